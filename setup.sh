@@ -1,0 +1,98 @@
+#!/usr/bin/env bash
+# pve set-up and entry point. Idempotent: a second run only checks and takes seconds.
+#   ./setup.sh run    set up, build, and run the small default job
+#   ./setup.sh test   set up (plus the Python readers used by the interop tests), build, run all tests
+#   ./setup.sh deps   set up only
+set -euo pipefail
+cd "$(dirname "$0")"
+ROOT=$(pwd)
+
+MUJOCO_VERSION=3.17.0
+# The PyPI wheel we take libmujoco from, pinned by file and by hash of the library inside it.
+MUJOCO_WHEEL=mujoco-3.17.0-cp311-cp311-manylinux_2_27_x86_64.manylinux_2_28_x86_64.whl
+MUJOCO_WHEEL_SHA256=d66928d86a2d1b601bbaa4dc11db50214d17d5301bb8afd84721313b67ff0874
+MUJOCO_SO_SHA256=23496b023ee80fb61ab71167e94bc649f9941710fde96b18bb8204fb332523ad
+MJ_DIR="$ROOT/third_party/mujoco-$MUJOCO_VERSION/lib"
+APT_PACKAGES="libegl1 libegl-mesa0 libgl1-mesa-dri"
+PY_TEST_PACKAGES="mcap==1.6.0 mcap-protobuf-support==0.6.0 polars==2.2.0"
+
+say() { echo "[setup] $*" >&2; }
+
+need_apt() {
+  local missing=()
+  for p in $APT_PACKAGES; do
+    dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
+  done
+  if [ ${#missing[@]} -gt 0 ]; then
+    say "installing Debian packages for headless EGL rendering: ${missing[*]}"
+    local sudo=""; [ "$(id -u)" -eq 0 ] || sudo=sudo
+    $sudo apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq "${missing[@]}" >/dev/null
+  fi
+}
+
+need_mujoco() {
+  local so="$MJ_DIR/libmujoco.so.$MUJOCO_VERSION"
+  if [ -f "$so" ] && echo "$MUJOCO_SO_SHA256  $so" | sha256sum -c --status; then
+    [ -L "$MJ_DIR/libmujoco.so" ] || ln -sf "libmujoco.so.$MUJOCO_VERSION" "$MJ_DIR/libmujoco.so"
+    return
+  fi
+  say "fetching MuJoCo $MUJOCO_VERSION from the PyPI wheel"
+  local tmp; tmp=$(mktemp -d)
+  python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.11 \
+    --implementation cp --platform manylinux_2_28_x86_64 -d "$tmp" "mujoco==$MUJOCO_VERSION"
+  echo "$MUJOCO_WHEEL_SHA256  $tmp/$MUJOCO_WHEEL" | sha256sum -c --status \
+    || { say "sha256 mismatch for $MUJOCO_WHEEL"; exit 1; }
+  python3 - "$tmp/$MUJOCO_WHEEL" "$tmp/x" <<'PY'
+import sys, zipfile
+z = zipfile.ZipFile(sys.argv[1])
+z.extractall(sys.argv[2], [n for n in z.namelist() if n.startswith("mujoco/libmujoco.so")])
+PY
+  echo "$MUJOCO_SO_SHA256  $tmp/x/mujoco/libmujoco.so.$MUJOCO_VERSION" | sha256sum -c --status \
+    || { say "sha256 mismatch for libmujoco.so.$MUJOCO_VERSION"; exit 1; }
+  mkdir -p "$MJ_DIR"
+  mv "$tmp/x/mujoco/libmujoco.so.$MUJOCO_VERSION" "$so.tmp" && mv "$so.tmp" "$so"
+  ln -sf "libmujoco.so.$MUJOCO_VERSION" "$MJ_DIR/libmujoco.so"
+  rm -rf "$tmp"
+}
+
+need_python_readers() {
+  # A project-local virtualenv so the interop tests never touch the system Python.
+  local venv="$ROOT/.venv"
+  [ -x "$venv/bin/python" ] || python3 -m venv "$venv"
+  local stamp="$venv/.pve-packages"
+  if [ "$(cat "$stamp" 2>/dev/null)" != "$PY_TEST_PACKAGES" ]; then
+    say "installing Python readers into .venv: $PY_TEST_PACKAGES"
+    "$venv/bin/python" -m pip install -q --disable-pip-version-check $PY_TEST_PACKAGES
+    echo "$PY_TEST_PACKAGES" > "$stamp"
+  fi
+}
+
+deps() {
+  need_apt
+  need_mujoco
+}
+
+cmd=${1:-run}
+case "$cmd" in
+  deps) deps ;;
+  run)
+    deps
+    cargo build --release --locked -q
+    say "collecting a small dataset of each task into datasets/demo"
+    for spec in pendulum:default cartpole:moving cartpole:static ball_in_cup:default; do
+      task=${spec%%:*}; cam=${spec##*:}
+      out="datasets/demo/$task-$cam"
+      if [ -f "$out/manifest.parquet" ]; then say "$out exists, skipping"; continue; fi
+      camarg=(); [ "$cam" = default ] || camarg=(--camera "$cam")
+      ./target/release/pve collect --task "$task" "${camarg[@]}" --episodes 20 --steps 20 --seed 1 --out "$out"
+      ./target/release/pve inspect "$out"
+    done
+    ;;
+  test)
+    deps
+    need_python_readers
+    PVE_PYTHON="$ROOT/.venv/bin/python" cargo test --release --locked
+    ;;
+  *) echo "usage: $0 [run|test|deps]" >&2; exit 2 ;;
+esac

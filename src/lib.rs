@@ -1,0 +1,14 @@
+//! pve: Position-Velocity Encoders — learning position/velocity states from pixels with
+//! robotic priors (see `../shared/paper/pve.tex` and the README).
+//!
+//! Stages live in their own modules; `main.rs` is only the command line.
+
+pub mod bench;
+pub mod collect;
+pub mod dataset;
+pub mod episode;
+pub mod inspect;
+pub mod mcap_file;
+pub mod proto;
+pub mod sim;
+pub mod task;

@@ -1,0 +1,173 @@
+//! The `pve` command line: argument parsing and printing only; the work is in the library.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Args, Parser, Subcommand};
+use pve::collect::{self, CollectArgs, CollectOptions, Shard};
+use pve::task::Task;
+
+#[derive(Parser)]
+#[command(
+    name = "pve",
+    version,
+    about = "Position-Velocity Encoders: state representations from pixels"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Collect random-start, random-policy episodes of a task as rendered MCAP files.
+    Collect(CollectCmd),
+    /// Summarise a dataset directory or one episode .mcap file.
+    Inspect {
+        /// A dataset directory (with manifest.parquet) or an episodes-NNNNN.mcap file.
+        path: PathBuf,
+        /// Also write a PNG contact sheet of the first episodes (one row each).
+        #[arg(long)]
+        sheet: Option<PathBuf>,
+        /// Episodes (rows) on the contact sheet.
+        #[arg(long, default_value_t = 8)]
+        sheet_rows: usize,
+    },
+    /// Throughput benchmarks.
+    #[command(subcommand)]
+    Bench(BenchCmd),
+}
+
+#[derive(Args)]
+struct DataArgs {
+    /// Task: pendulum, cartpole or ball_in_cup.
+    #[arg(long)]
+    task: Task,
+    /// Camera (default: the task's first; cartpole has "moving" and "static").
+    #[arg(long)]
+    camera: Option<String>,
+    /// Number of episodes.
+    #[arg(long, default_value_t = 1000)]
+    episodes: u32,
+    /// Steps (observations) per episode.
+    #[arg(long, default_value_t = 20)]
+    steps: u32,
+    /// Image side in pixels (square RGB frames).
+    #[arg(long, default_value_t = 64)]
+    size: u32,
+    /// Base seed; episode e uses the ChaCha8 stream e of this seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Episodes per MCAP file.
+    #[arg(long, default_value_t = 100)]
+    episodes_per_file: u32,
+}
+
+impl DataArgs {
+    fn resolve(&self) -> CollectArgs {
+        CollectArgs {
+            task: self.task,
+            camera: self
+                .camera
+                .clone()
+                .unwrap_or_else(|| self.task.default_camera().into()),
+            episodes: self.episodes,
+            steps: self.steps,
+            size: self.size,
+            seed: self.seed,
+            episodes_per_file: self.episodes_per_file,
+        }
+    }
+}
+
+#[derive(Args)]
+struct CollectCmd {
+    #[command(flatten)]
+    data: DataArgs,
+    /// Output directory (must be empty or absent, unless joining other shards).
+    #[arg(long)]
+    out: PathBuf,
+    /// Worker threads, each with its own renderer (default: all cores).
+    #[arg(long)]
+    workers: Option<usize>,
+    /// Collect only shard K of N (K/N, 0-based) of the episode files.
+    #[arg(long)]
+    shard: Option<Shard>,
+}
+
+#[derive(Subcommand)]
+enum BenchCmd {
+    /// Collect throughput in frames/s: sim+render ceiling, 1 worker, all workers.
+    Collect {
+        #[command(flatten)]
+        data: DataArgs,
+        /// Largest worker count to measure.
+        #[arg(long)]
+        workers: Option<usize>,
+    },
+}
+
+fn main() -> ExitCode {
+    // Mesa's llvmpipe splits each frame over its own threads, which for small frames costs more
+    // than it gains and fights our one-renderer-per-worker parallelism: rasterise inline.
+    if std::env::var_os("LP_NUM_THREADS").is_none() {
+        // SAFETY: no other thread exists yet.
+        unsafe { std::env::set_var("LP_NUM_THREADS", "0") };
+    }
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> anyhow::Result<()> {
+    use std::io::IsTerminal;
+    match cli.command {
+        Command::Collect(c) => {
+            let args = c.data.resolve();
+            let mut opts = CollectOptions {
+                shard: c.shard,
+                progress: std::io::stderr().is_terminal(),
+                ..Default::default()
+            };
+            if let Some(w) = c.workers {
+                opts.workers = w;
+            }
+            let r = collect::collect(&args, &c.out, &opts)?;
+            println!(
+                "collect {} ({}): {} episodes, {} frames in {} files, {:.1} s, {:.0} frames/s{}",
+                args.task,
+                args.camera,
+                r.episodes,
+                r.frames,
+                r.files,
+                r.seconds,
+                r.frames_per_second(),
+                if r.complete {
+                    ""
+                } else {
+                    " (shard done; manifest waits for the other shards)"
+                }
+            );
+        }
+        Command::Inspect {
+            path,
+            sheet,
+            sheet_rows,
+        } => {
+            print!("{}", pve::inspect::inspect(&path)?);
+            if let Some(png) = sheet {
+                pve::inspect::contact_sheet(&path, &png, sheet_rows)?;
+                println!("  contact sheet: {}", png.display());
+            }
+        }
+        Command::Bench(BenchCmd::Collect { data, workers }) => {
+            let workers = workers.unwrap_or_else(|| CollectOptions::default().workers);
+            print!("{}", pve::bench::collect_bench(&data.resolve(), workers)?);
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,194 @@
+//! The paper's three control tasks: each is our own MJCF model plus what the rest of pve needs
+//! to know about it (timing, actions, reward, probe targets, cameras, random starts).
+//! The README's task table documents the same facts; keep them in step.
+
+use std::f64::consts::PI;
+use std::fmt;
+use std::str::FromStr;
+
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Task {
+    Pendulum,
+    Cartpole,
+    BallInCup,
+}
+
+/// Half-width of the cup's inside and the height band in which a ball centre counts as "in".
+const CUP_INNER_HALF_WIDTH: f64 = 0.10;
+const CUP_IN_Z: (f64, f64) = (-0.04, 0.08);
+/// The string tying the ball to the cup's anchor, which sits this far below the cup origin.
+const STRING_LENGTH: f64 = 0.25;
+const ANCHOR_DZ: f64 = -0.08;
+
+impl Task {
+    pub const ALL: [Task; 3] = [Task::Pendulum, Task::Cartpole, Task::BallInCup];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Task::Pendulum => "pendulum",
+            Task::Cartpole => "cartpole",
+            Task::BallInCup => "ball_in_cup",
+        }
+    }
+
+    /// The MJCF model, compiled into the binary so a dataset never depends on a file path.
+    pub fn mjcf(self) -> &'static str {
+        match self {
+            Task::Pendulum => include_str!("tasks/pendulum.xml"),
+            Task::Cartpole => include_str!("tasks/cartpole.xml"),
+            Task::BallInCup => include_str!("tasks/ball_in_cup.xml"),
+        }
+    }
+
+    /// Camera names in the MJCF; the first is the default.
+    pub fn cameras(self) -> &'static [&'static str] {
+        match self {
+            Task::Pendulum => &["front"],
+            Task::Cartpole => &["moving", "static"],
+            Task::BallInCup => &["front"],
+        }
+    }
+
+    pub fn default_camera(self) -> &'static str {
+        self.cameras()[0]
+    }
+
+    /// Checks a camera name, with an error that lists the task's cameras.
+    pub fn camera(self, name: &str) -> anyhow::Result<&'static str> {
+        self.cameras()
+            .iter()
+            .copied()
+            .find(|c| *c == name)
+            .ok_or_else(|| {
+                anyhow::anyhow!(
+                    "unknown camera '{name}' for task '{self}': expected one of {}",
+                    self.cameras().join(", ")
+                )
+            })
+    }
+
+    /// Physics steps per observation (the control step); the physics timestep is in the MJCF.
+    pub fn substeps(self) -> usize {
+        match self {
+            Task::Pendulum | Task::Cartpole => 5, // 0.01 s x 5 = 0.05 s
+            Task::BallInCup => 10,                // 0.005 s x 10 = 0.05 s
+        }
+    }
+
+    pub fn action_dim(self) -> usize {
+        match self {
+            Task::Pendulum | Task::Cartpole => 1,
+            Task::BallInCup => 2,
+        }
+    }
+
+    /// Bounds of every action dimension (the actuators' ctrlrange).
+    pub fn action_bounds(self) -> (f64, f64) {
+        (-1.0, 1.0)
+    }
+
+    /// Names of the probe targets, in the order `targets` writes them.
+    pub fn target_names(self) -> &'static [&'static str] {
+        match self {
+            Task::Pendulum => &["cos_theta", "sin_theta", "theta_dot"],
+            Task::Cartpole => &["x", "cos_theta", "sin_theta", "x_dot", "theta_dot"],
+            Task::BallInCup => &[
+                "cup_x",
+                "cup_z",
+                "ball_x",
+                "ball_z",
+                "cup_x_dot",
+                "cup_z_dot",
+                "ball_x_dot",
+                "ball_z_dot",
+            ],
+        }
+    }
+
+    /// Probe targets from the true state. Angles are 0 when the pole points up.
+    pub fn targets(self, qpos: &[f64], qvel: &[f64]) -> Vec<f64> {
+        match self {
+            Task::Pendulum => vec![qpos[0].cos(), qpos[0].sin(), qvel[0]],
+            Task::Cartpole => vec![qpos[0], qpos[1].cos(), qpos[1].sin(), qvel[0], qvel[1]],
+            Task::BallInCup => {
+                let mut t = qpos[..4].to_vec();
+                t.extend_from_slice(&qvel[..4]);
+                t
+            }
+        }
+    }
+
+    /// Reward in [0, 1] of a state.
+    pub fn reward(self, qpos: &[f64], _qvel: &[f64]) -> f64 {
+        match self {
+            // 1 upright, 0 hanging down.
+            Task::Pendulum => 0.5 * (1.0 + qpos[0].cos()),
+            // Upright pole, scaled from 1 (cart centred) down to ~0.5 at the rail's ends.
+            Task::Cartpole => {
+                let upright = 0.5 * (1.0 + qpos[1].cos());
+                let centred = 0.5 + 0.5 * (-qpos[0] * qpos[0]).exp();
+                upright * centred
+            }
+            Task::BallInCup => {
+                let (dx, dz) = (qpos[2] - qpos[0], qpos[3] - qpos[1]);
+                let inside = dx.abs() < CUP_INNER_HALF_WIDTH && dz > CUP_IN_Z.0 && dz < CUP_IN_Z.1;
+                if inside { 1.0 } else { 0.0 }
+            }
+        }
+    }
+
+    /// A random start for data collection: positions and velocities drawn uniformly from the
+    /// ranges documented in the README. Returns (qpos, qvel).
+    pub fn random_start(self, rng: &mut impl Rng) -> (Vec<f64>, Vec<f64>) {
+        let mut u = |lo: f64, hi: f64| rng.random_range(lo..hi);
+        match self {
+            Task::Pendulum => (vec![u(-PI, PI)], vec![u(-6.0, 6.0)]),
+            Task::Cartpole => (
+                vec![u(-1.6, 1.6), u(-PI, PI)],
+                vec![u(-1.5, 1.5), u(-6.0, 6.0)],
+            ),
+            Task::BallInCup => {
+                let (cx, cz) = (u(-0.18, 0.18), u(-0.18, 0.18));
+                // One start in five has the ball resting inside the cup; the others hang it on
+                // a slack or taut string anywhere around the anchor, clear of the cup.
+                let (dx, dz) = if u(0.0, 1.0) < 0.2 {
+                    (u(-0.06, 0.06), u(0.0, 0.05))
+                } else {
+                    loop {
+                        let (r, phi) = (u(0.12, STRING_LENGTH * 0.95), u(-PI, PI));
+                        let (dx, dz) = (r * phi.cos(), ANCHOR_DZ + r * phi.sin());
+                        if !(dx.abs() < 0.19 && dz > -0.13 && dz < 0.14) {
+                            break (dx, dz);
+                        }
+                    }
+                };
+                let qpos = vec![cx, cz, cx + dx, cz + dz];
+                let qvel = vec![u(-0.5, 0.5), u(-0.5, 0.5), u(-1.5, 1.5), u(-1.5, 1.5)];
+                (qpos, qvel)
+            }
+        }
+    }
+}
+
+impl fmt::Display for Task {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Task {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> anyhow::Result<Task> {
+        Task::ALL
+            .into_iter()
+            .find(|t| t.name() == s)
+            .ok_or_else(|| {
+                let names: Vec<_> = Task::ALL.iter().map(|t| t.name()).collect();
+                anyhow::anyhow!("unknown task '{s}': expected one of {}", names.join(", "))
+            })
+    }
+}
