@@ -7,6 +7,7 @@ use std::time::Instant;
 use anyhow::Result;
 
 use crate::collect::{self, CollectArgs, CollectOptions};
+use crate::dataset::Dataset;
 use crate::episode;
 use crate::sim::Simulator;
 
@@ -36,20 +37,29 @@ pub fn collect_bench(args: &CollectArgs, max_workers: usize) -> Result<String> {
     let raw = frames as f64 / t.elapsed().as_secs_f64();
     let _ = writeln!(out, "  sim+render only, 1 thread: {raw:>8.0} frames/s");
 
+    let mut counts = vec![1];
+    if max_workers > 1 {
+        counts.push(max_workers);
+    }
     let mut one = 0.0;
-    for workers in [1, max_workers] {
-        if workers == 1 && one > 0.0 {
-            continue;
-        }
+    for workers in counts {
         let dir = scratch_dir(workers);
         let opts = CollectOptions {
             workers,
             shard: None,
             progress: false,
         };
-        let report = collect::collect(args, &dir, &opts);
+        let result = collect::collect(args, &dir, &opts).and_then(|report| {
+            // Reading back is what every later stage pays: time the library reader too.
+            let t = Instant::now();
+            let n = Dataset::open(&dir)?.read_all()?.len() * args.steps as usize;
+            Ok((
+                report.frames_per_second(),
+                n as f64 / t.elapsed().as_secs_f64(),
+            ))
+        });
         let _ = std::fs::remove_dir_all(&dir);
-        let fps = report?.frames_per_second();
+        let (fps, read_fps) = result?;
         if workers == 1 {
             one = fps;
         }
@@ -59,9 +69,10 @@ pub fn collect_bench(args: &CollectArgs, max_workers: usize) -> Result<String> {
             fps / raw,
             fps / one
         );
-        if max_workers == 1 {
-            break;
-        }
+        let _ = writeln!(
+            out,
+            "  read back, 1 thread:       {read_fps:>8.0} frames/s  (decode + checks)"
+        );
     }
     Ok(out)
 }
