@@ -3,6 +3,8 @@
 //! project-local MuJoCo library that `./setup.sh` installs.
 use std::path::PathBuf;
 
+use sha2::{Digest, Sha256};
+
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let manifest = PathBuf::from(std::env::var("CARGO_MANIFEST_DIR")?);
     let mj = manifest.join("third_party/mujoco-3.17.0/lib");
@@ -22,5 +24,33 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         prost::Message::encode_to_vec(&fds),
     )?;
     prost_build::Config::new().compile_fds(fds)?;
+
+    // Per-stage code hashes: a pipeline stage reruns when a file it depends on changes.
+    let collect_files = [
+        "src/task.rs",
+        "src/sim.rs",
+        "src/episode.rs",
+        "src/collect.rs",
+        "src/mcap_file.rs",
+        "src/dataset.rs",
+        "src/proto.rs",
+        "src/tasks/pendulum.xml",
+        "src/tasks/cartpole.xml",
+        "src/tasks/ball_in_cup.xml",
+        "schemas/pve/episode.proto",
+        "schemas/foxglove/RawImage.proto",
+        "Cargo.lock",
+    ];
+    let mut consts = String::new();
+    for (name, files) in [("COLLECT", &collect_files[..])] {
+        let mut h = Sha256::new();
+        for f in files {
+            println!("cargo::rerun-if-changed={f}");
+            h.update(f.as_bytes());
+            h.update(std::fs::read(manifest.join(f))?);
+        }
+        consts += &format!("pub const {name}: &str = \"{:x}\";\n", h.finalize());
+    }
+    std::fs::write(out.join("code_hash.rs"), consts)?;
     Ok(())
 }

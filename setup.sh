@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # pve set-up and entry point. Idempotent: a second run only checks and takes seconds.
-#   ./setup.sh run    set up, build, and run the small default job
+#   ./setup.sh run    set up, build, and run the small default pipeline (pipelines/quick.toml)
 #   ./setup.sh test   set up (plus the Python readers used by the interop tests), build, run all tests
 #   ./setup.sh deps   set up only
 set -euo pipefail
@@ -79,15 +79,7 @@ case "$cmd" in
   run)
     deps
     cargo build --release --locked -q
-    say "collecting a small dataset of each task into datasets/demo"
-    for spec in pendulum:default cartpole:moving cartpole:static ball_in_cup:default; do
-      task=${spec%%:*}; cam=${spec##*:}
-      out="datasets/demo/$task-$cam"
-      if [ -f "$out/manifest.parquet" ]; then say "$out exists, skipping"; continue; fi
-      camarg=(); [ "$cam" = default ] || camarg=(--camera "$cam")
-      ./target/release/pve collect --task "$task" "${camarg[@]}" --episodes 20 --steps 20 --seed 1 --out "$out"
-      ./target/release/pve inspect "$out"
-    done
+    ./target/release/pve run pipelines/quick.toml
     ;;
   test)
     deps

@@ -5,6 +5,8 @@ use std::process::ExitCode;
 
 use clap::{Args, Parser, Subcommand};
 use pve::collect::{self, CollectArgs, CollectOptions, Shard};
+use pve::pipeline::Stage;
+use pve::runner::{self, RunOptions, Runner};
 use pve::task::Task;
 
 #[derive(Parser)]
@@ -33,9 +35,67 @@ enum Command {
         #[arg(long, default_value_t = 8)]
         sheet_rows: usize,
     },
+    /// Run a pipeline make-style: only stages whose config, inputs or code changed.
+    Run(RunCmd),
+    /// Show each stage of a pipeline as up-to-date, stale (and why) or missing.
+    Status {
+        /// The pipeline file, e.g. pipelines/quick.toml.
+        file: PathBuf,
+        #[command(flatten)]
+        root: RootArg,
+        /// Machine-readable output.
+        #[arg(long)]
+        json: bool,
+    },
     /// Throughput benchmarks.
     #[command(subcommand)]
     Bench(BenchCmd),
+}
+
+#[derive(Args)]
+struct RootArg {
+    /// Where experiments' outputs go (default: $PVE_ROOT, else ./datasets).
+    #[arg(long)]
+    root: Option<PathBuf>,
+}
+
+impl RootArg {
+    fn resolve(&self) -> PathBuf {
+        self.root
+            .clone()
+            .or_else(|| std::env::var_os(runner::ROOT_ENV).map(PathBuf::from))
+            .unwrap_or_else(|| PathBuf::from(runner::DEFAULT_ROOT))
+    }
+}
+
+#[derive(Args)]
+struct RunCmd {
+    /// The pipeline file, e.g. pipelines/quick.toml.
+    file: PathBuf,
+    #[command(flatten)]
+    root: RootArg,
+    /// Rerun this stage even if it is up to date (repeatable).
+    #[arg(long, value_parser = parse_stage)]
+    force: Vec<Stage>,
+    /// Run only up to this stage (it and what it depends on).
+    #[arg(long, value_parser = parse_stage)]
+    until: Option<Stage>,
+    /// Run only this stage (its inputs must be up to date).
+    #[arg(long, value_parser = parse_stage, conflicts_with = "until")]
+    only: Option<Stage>,
+    /// Print the plan without running anything.
+    #[arg(long)]
+    dry_run: bool,
+    /// No per-stage lines or progress bars.
+    #[arg(long)]
+    quiet: bool,
+    /// Print a machine-readable summary (JSON) at the end.
+    #[arg(long)]
+    json: bool,
+}
+
+fn parse_stage(s: &str) -> Result<Stage, String> {
+    Stage::parse(s).map_err(|e| e.to_string())
 }
 
 #[derive(Args)]
@@ -162,6 +222,41 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             if let Some(png) = sheet {
                 pve::inspect::contact_sheet(&path, &png, sheet_rows)?;
                 println!("  contact sheet: {}", png.display());
+            }
+        }
+        Command::Run(r) => {
+            let runner = Runner::new(&r.file, &r.root.resolve())?;
+            let opts = RunOptions {
+                force: r.force,
+                until: r.until,
+                only: r.only,
+                dry_run: r.dry_run,
+                quiet: r.quiet || r.json,
+            };
+            let reports = runner.run(&opts)?;
+            if r.json {
+                let v = serde_json::json!({ "experiment": runner.pipeline.experiment, "stages": reports });
+                println!("{}", serde_json::to_string_pretty(&v)?);
+            }
+        }
+        Command::Status { file, root, json } => {
+            let runner = Runner::new(&file, &root.resolve())?;
+            let status = runner.status();
+            if json {
+                let v: Vec<_> = status
+                    .iter()
+                    .map(|(s, f)| serde_json::json!({ "stage": s.name(), "status": f.label() }))
+                    .collect();
+                println!("{}", serde_json::to_string_pretty(&v)?);
+            } else {
+                println!(
+                    "experiment {} ({})",
+                    runner.pipeline.experiment,
+                    runner.dir.display()
+                );
+                for (s, f) in status {
+                    println!("  {:<14} {}", s.name(), f.label());
+                }
             }
         }
         Command::Bench(BenchCmd::Collect { data, workers }) => {

@@ -1,0 +1,187 @@
+//! A pipeline file (`pipelines/<name>.toml`, format in `schemas/pipeline.md`): one experiment,
+//! the configuration of each stage, and the fixed stage graph.
+
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use serde::{Deserialize, Serialize};
+
+use crate::collect::CollectArgs;
+use crate::task::Task;
+
+/// The stages, in dependency order. Later stages (train, encode, probe, viz, nfq) join this
+/// graph as they are implemented.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum Stage {
+    CollectTrain,
+    CollectTest,
+}
+
+impl Stage {
+    pub const ALL: [Stage; 2] = [Stage::CollectTrain, Stage::CollectTest];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Stage::CollectTrain => "collect_train",
+            Stage::CollectTest => "collect_test",
+        }
+    }
+
+    pub fn parse(s: &str) -> Result<Stage> {
+        Stage::ALL
+            .into_iter()
+            .find(|st| st.name() == s)
+            .with_context(|| {
+                let names: Vec<_> = Stage::ALL.iter().map(|s| s.name()).collect();
+                format!("unknown stage '{s}': expected one of {}", names.join(", "))
+            })
+    }
+
+    /// The stages whose outputs this stage reads.
+    pub fn inputs(self) -> &'static [Stage] {
+        match self {
+            Stage::CollectTrain | Stage::CollectTest => &[],
+        }
+    }
+
+    /// The pipeline-file key of a field of this stage's resolved config, for messages.
+    pub fn key_path(self, field: &str) -> String {
+        let split = match self {
+            Stage::CollectTrain => "train",
+            Stage::CollectTest => "test",
+        };
+        match field {
+            "episodes" | "seed" => format!("collect.{split}.{field}"),
+            _ => format!("collect.{field}"),
+        }
+    }
+
+    /// Hash of the source files this stage's result depends on (computed by build.rs), so
+    /// a code change reruns exactly the stages it can affect.
+    pub fn code_hash(self) -> &'static str {
+        match self {
+            Stage::CollectTrain | Stage::CollectTest => crate::code_hash::COLLECT,
+        }
+    }
+}
+
+/// The file as written by the user.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct PipelineFile {
+    experiment: ExperimentSection,
+    collect: CollectSection,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ExperimentSection {
+    name: String,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct CollectSection {
+    task: Task,
+    camera: Option<String>,
+    #[serde(default = "default_steps")]
+    steps: u32,
+    #[serde(default = "default_size")]
+    size: u32,
+    #[serde(default = "default_episodes_per_file")]
+    episodes_per_file: u32,
+    train: SplitSection,
+    test: SplitSection,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SplitSection {
+    episodes: u32,
+    seed: u64,
+}
+
+fn default_steps() -> u32 {
+    20
+}
+fn default_size() -> u32 {
+    64
+}
+fn default_episodes_per_file() -> u32 {
+    100
+}
+
+/// A loaded, validated pipeline with every stage's configuration resolved (defaults filled).
+#[derive(Clone, Debug)]
+pub struct Pipeline {
+    pub experiment: String,
+    pub collect_train: CollectArgs,
+    pub collect_test: CollectArgs,
+}
+
+/// The resolved configuration of one stage, as recorded in its stamp.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+#[serde(untagged)]
+pub enum StageConfig {
+    Collect(CollectArgs),
+}
+
+impl Pipeline {
+    pub fn load(path: &Path) -> Result<Pipeline> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read pipeline {}", path.display()))?;
+        Pipeline::parse(&text).with_context(|| format!("in pipeline {}", path.display()))
+    }
+
+    pub fn parse(text: &str) -> Result<Pipeline> {
+        // toml's errors carry the line, column and key ("unknown field", "missing field",
+        // "invalid type"), with the offending line quoted.
+        let file: PipelineFile = toml::from_str(text).map_err(|e| anyhow::anyhow!("{e}"))?;
+        let name = file.experiment.name;
+        anyhow::ensure!(
+            !name.is_empty()
+                && name
+                    .chars()
+                    .all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c))
+                && !name.starts_with('.'),
+            "experiment.name = '{name}': expected letters, digits, '-', '_' or '.' (it names a directory)"
+        );
+        let c = &file.collect;
+        let split = |s: &SplitSection, key: &str| -> Result<CollectArgs> {
+            let args = CollectArgs {
+                task: c.task,
+                camera: c
+                    .camera
+                    .clone()
+                    .unwrap_or_else(|| c.task.default_camera().into()),
+                episodes: s.episodes,
+                steps: c.steps,
+                size: c.size,
+                seed: s.seed,
+                episodes_per_file: c.episodes_per_file,
+            };
+            args.validate()
+                .with_context(|| format!("invalid [collect] / [{key}] settings"))?;
+            Ok(args)
+        };
+        let collect_train = split(&c.train, "collect.train")?;
+        let collect_test = split(&c.test, "collect.test")?;
+        anyhow::ensure!(
+            c.train.seed != c.test.seed,
+            "collect.train.seed and collect.test.seed are both {}: the test split must be collected with its own seed",
+            c.train.seed
+        );
+        Ok(Pipeline {
+            experiment: name,
+            collect_train,
+            collect_test,
+        })
+    }
+
+    pub fn config(&self, stage: Stage) -> StageConfig {
+        match stage {
+            Stage::CollectTrain => StageConfig::Collect(self.collect_train.clone()),
+            Stage::CollectTest => StageConfig::Collect(self.collect_test.clone()),
+        }
+    }
+}
