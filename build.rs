@@ -52,5 +52,22 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         consts += &format!("pub const {name}: &str = \"{:x}\";\n", h.finalize());
     }
     std::fs::write(out.join("code_hash.rs"), consts)?;
+
+    // Versions of the crates whose behaviour shapes our artifacts, from Cargo.lock.
+    let lock = std::fs::read_to_string(manifest.join("Cargo.lock"))?;
+    let wanted = ["candle-core", "mujoco-rs", "mcap", "parquet", "prost", "safetensors"];
+    let mut crates = String::from("pub const CRATES: &[(&str, &str)] = &[\n");
+    let mut name = "";
+    for line in lock.lines() {
+        if let Some(n) = line.strip_prefix("name = ") {
+            name = n.trim_matches('"');
+        } else if let Some(v) = line.strip_prefix("version = ") {
+            if wanted.contains(&name) {
+                crates += &format!("    (\"{name}\", {v}),\n");
+            }
+        }
+    }
+    crates += "];\n";
+    std::fs::write(out.join("versions.rs"), crates)?;
     Ok(())
 }

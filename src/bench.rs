@@ -80,3 +80,61 @@ pub fn collect_bench(args: &CollectArgs, max_workers: usize) -> Result<String> {
 fn scratch_dir(tag: usize) -> PathBuf {
     std::env::temp_dir().join(format!("pve-bench-{}-{tag}", std::process::id()))
 }
+
+/// Training-step throughput: forward + backward + Adam of one mini-batch (B sequences x T
+/// steps) of `size` x `size` frames, the real [`Trainer::step`] on synthetic frames.
+pub fn train_bench(size: usize, steps: usize, batch_sequences: usize, alpha: f64) -> Result<String> {
+    use crate::task::Task;
+    use crate::train::{TrainConfig, Trainer, sample_batch};
+    let mut cfg = TrainConfig::paper(Task::Pendulum);
+    cfg.batch_sequences = batch_sequences;
+    let mut trainer = Trainer::new(cfg.clone(), Task::Pendulum, size, crate::train::default_device()?)?;
+    // Phase 2 at full alpha exercises every prior; alpha = 0 is phase 1 (2 priors).
+    if alpha > 0.0 {
+        trainer.progress.phase = 2;
+        trainer.progress.phase_start = 0;
+        trainer.progress.step = cfg.ramp_steps as u64;
+    }
+    let episodes = synthetic_episodes(size, cfg.sequence_length, 8);
+    let images = (batch_sequences * cfg.sequence_length) as f64;
+    let flops = 3.0 * trainer.enc.shape.forward_flops() * images; // forward + 2x for backward
+    let mut times = Vec::new();
+    for i in 0..steps + 1 {
+        let batch = sample_batch(&episodes, &cfg, 1, i as u64, &trainer.device)?;
+        let t = Instant::now();
+        trainer.step(&batch, false)?;
+        if i > 0 {
+            times.push(t.elapsed().as_secs_f64()); // the first step warms up allocations
+        }
+    }
+    times.sort_by(f64::total_cmp);
+    let median = times[times.len() / 2];
+    Ok(format!(
+        "train step {size}x{size}, batch {batch_sequences}x{} = {images} images, alpha {alpha}: median {:.1} ms/step over {steps} steps, {:.0} images/s, {:.1} GFLOP/s\n",
+        cfg.sequence_length,
+        median * 1e3,
+        images / median,
+        flops / median / 1e9
+    ))
+}
+
+fn synthetic_episodes(size: usize, steps: usize, n: usize) -> Vec<crate::episode::Episode> {
+    (0..n)
+        .map(|id| crate::episode::Episode {
+            id: id as u32,
+            steps,
+            size,
+            nq: 1,
+            nv: 1,
+            action_dim: 1,
+            n_targets: 0,
+            images: (0..steps * size * size * 3).map(|i| ((i * 2654435761 + id * 97) >> 7) as u8).collect(),
+            time: vec![0.0; steps],
+            qpos: vec![0.0; steps],
+            qvel: vec![0.0; steps],
+            targets: vec![],
+            actions: (0..steps).map(|t| (t as f64 * 0.37).sin()).collect(),
+            rewards: vec![0.0; steps],
+        })
+        .collect()
+}

@@ -80,18 +80,22 @@ pub fn write_manifest(path: &Path, rows: &[ManifestRow], info: &DatasetInfo) -> 
             col_u32(|r| r.size),
         ],
     )?;
+    write_parquet(path, &batch, &[("pve".into(), serde_json::to_string(info)?)])
+}
+
+/// Writes one record batch as a zstd-compressed Parquet file, atomically, with key-value
+/// metadata (pve records its provenance there).
+pub fn write_parquet(path: &Path, batch: &RecordBatch, metadata: &[(String, String)]) -> Result<()> {
+    let kv = metadata.iter().map(|(k, v)| KeyValue::new(k.clone(), v.clone())).collect();
     let props = WriterProperties::builder()
         .set_compression(Compression::ZSTD(ZstdLevel::default()))
-        .set_key_value_metadata(Some(vec![KeyValue::new(
-            "pve".into(),
-            serde_json::to_string(info)?,
-        )]))
+        .set_key_value_metadata(Some(kv))
         .build();
     let tmp = mcap_file::temp_path(path);
     let write = || -> Result<()> {
         let file = File::create(&tmp)?;
-        let mut w = ArrowWriter::try_new(file, schema, Some(props))?;
-        w.write(&batch)?;
+        let mut w = ArrowWriter::try_new(file, batch.schema(), Some(props))?;
+        w.write(batch)?;
         w.into_inner()?.sync_all()?;
         std::fs::rename(&tmp, path)?;
         Ok(())

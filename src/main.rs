@@ -165,6 +165,21 @@ enum BenchCmd {
         #[arg(long)]
         workers: Option<usize>,
     },
+    /// Training-step throughput (forward + backward + Adam) in images/s and GFLOP/s.
+    Train {
+        /// Image side in pixels.
+        #[arg(long, default_value_t = 64)]
+        size: usize,
+        /// Timed steps (after one warm-up step); the median is reported.
+        #[arg(long, default_value_t = 10)]
+        steps: usize,
+        /// Sequences per mini-batch (of 10 steps each).
+        #[arg(long, default_value_t = 32)]
+        batch: usize,
+        /// Velocity scaling: 10 times all six priors' terms (phase 2), 0 only variation and slowness (phase 1).
+        #[arg(long, default_value_t = 10.0)]
+        alpha: f64,
+    },
 }
 
 fn main() -> ExitCode {
@@ -258,6 +273,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     println!("  {:<14} {}", s.name(), f.label());
                 }
             }
+        }
+        Command::Bench(BenchCmd::Train { size, steps, batch, alpha }) => {
+            print!("{}", pve::bench::train_bench(size, steps, batch, alpha)?);
         }
         Command::Bench(BenchCmd::Collect { data, workers }) => {
             let workers = workers.unwrap_or_else(|| CollectOptions::default().workers);

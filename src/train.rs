@@ -1,0 +1,818 @@
+//! `pve train`: learn the encoder from unlabelled episodes by making its position-velocity
+//! states consistent with the robotic priors (paper, "Training Procedure"). Read top to
+//! bottom: config, data and mini-batches, one training step, the curriculum loop, outputs.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail, ensure};
+use candle_core::backprop::GradStore;
+use candle_core::{DType, Device, Tensor, Var};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use serde::{Deserialize, Serialize};
+
+use crate::dataset::Dataset;
+use crate::encoder::{Encoder, EncoderShape, save_safetensors};
+use crate::episode::Episode;
+use crate::priors::{self, Prior};
+use crate::task::Task;
+
+// ---------------------------------------------------------------------------------------
+// Configuration
+
+/// Loss weights, one per prior (the paper's Table 2), or "auto".
+#[derive(Clone, Debug, PartialEq)]
+pub enum Weights {
+    Manual(BTreeMap<Prior, f64>),
+    /// Balance the priors' gradient norms in the encoder parameters (see [`Trainer::auto_weights`]).
+    Auto,
+}
+
+impl Weights {
+    /// Table 2: pendulum and cart-pole share weights; ball in cup adds controllability.
+    pub fn paper(task: Task) -> Weights {
+        let w = match task {
+            Task::Pendulum | Task::Cartpole => [1.0, 1.0, 0.1, 0.1, 0.2, 0.0],
+            Task::BallInCup => [1.0, 1.0, 0.001, 0.02, 0.005, 0.5],
+        };
+        Weights::Manual(Prior::ALL.into_iter().zip(w).collect())
+    }
+}
+
+/// When a phase has converged: the validation loss (fixed reference weights) has not improved
+/// by `min_improvement` (relative) over its best for `patience` evaluations, after at least
+/// `min_steps`; a phase never runs more than `max_steps`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Convergence {
+    pub min_steps: usize,
+    pub max_steps: usize,
+    pub patience: usize,
+    pub min_improvement: f64,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    pub seed: u64,
+    /// k, the dimension of the position state.
+    pub state_dim: usize,
+    pub batch_sequences: usize,
+    pub sequence_length: usize,
+    pub learning_rate: f64,
+    /// Final velocity scaling, reached at the end of the phase-2 ramp.
+    pub alpha: f64,
+    /// Phase-2 steps over which alpha rises linearly from 0 to `alpha`.
+    pub ramp_steps: usize,
+    /// Std of the Gaussian noise added to encoded positions during training, so that norms
+    /// are never exactly zero (their gradient is undefined there).
+    pub noise_std: f64,
+    pub weights: Weights,
+    /// Fraction of training episodes held out for the convergence test.
+    pub validation_fraction: f64,
+    pub validation_batches: usize,
+    pub eval_every: usize,
+    pub log_every: usize,
+    pub checkpoint_every: usize,
+    /// auto weights: step size of the log-space moving average towards the balancing weights.
+    pub auto_rate: f64,
+    pub phase1: Convergence,
+    pub phase2: Convergence,
+}
+
+impl TrainConfig {
+    /// The paper's hyperparameters; step counts sized for 1000 x 20 episodes.
+    pub fn paper(task: Task) -> TrainConfig {
+        TrainConfig {
+            seed: 0,
+            state_dim: 5,
+            batch_sequences: 32,
+            sequence_length: 10,
+            learning_rate: 1e-3,
+            alpha: 10.0,
+            ramp_steps: 2000,
+            noise_std: 1e-3,
+            weights: Weights::paper(task),
+            validation_fraction: 0.1,
+            validation_batches: 4,
+            eval_every: 100,
+            log_every: 10,
+            checkpoint_every: 500,
+            auto_rate: 0.1,
+            phase1: Convergence { min_steps: 1000, max_steps: 10000, patience: 5, min_improvement: 0.01 },
+            phase2: Convergence { min_steps: 500, max_steps: 10000, patience: 5, min_improvement: 0.01 },
+        }
+    }
+
+    pub fn validate(&self, task: Task) -> Result<()> {
+        ensure!(self.state_dim >= 1, "train.state_dim must be at least 1");
+        ensure!(self.batch_sequences >= 2, "train.batch_sequences must be at least 2 (variation compares sequences)");
+        ensure!(self.sequence_length >= 3, "train.sequence_length must be at least 3 (accelerations need 3 steps)");
+        ensure!(self.learning_rate > 0.0 && self.learning_rate.is_finite(), "train.learning_rate must be positive");
+        ensure!(self.alpha >= 0.0 && self.alpha.is_finite(), "train.alpha must be >= 0");
+        ensure!(self.noise_std >= 0.0, "train.noise_std must be >= 0");
+        ensure!((0.0..1.0).contains(&self.validation_fraction), "train.validation_fraction must be in [0, 1)");
+        ensure!(self.log_every >= 1 && self.eval_every >= 1 && self.checkpoint_every >= 1, "train.*_every must be >= 1");
+        ensure!(self.eval_every % self.log_every == 0, "train.eval_every must be a multiple of train.log_every");
+        for (name, c) in [("phase1", &self.phase1), ("phase2", &self.phase2)] {
+            ensure!(c.min_steps <= c.max_steps && c.max_steps >= 1, "train.{name}: need 1 <= max_steps and min_steps <= max_steps");
+        }
+        if let Weights::Manual(w) = &self.weights {
+            for (p, v) in w {
+                ensure!(*v >= 0.0 && v.is_finite(), "train.weights.{} = {v}: weights must be >= 0", p.name());
+            }
+            let control = w.get(&Prior::Controllability).copied().unwrap_or(0.0);
+            ensure!(
+                control == 0.0 || task.action_dim() <= self.state_dim,
+                "controllability pairs action dimension i with state dimension i: needs state_dim >= {}",
+                task.action_dim()
+            );
+        }
+        Ok(())
+    }
+
+    /// The priors that take part: weight > 0 in manual mode; in auto mode those the task's
+    /// paper weights use.
+    pub fn active(&self, task: Task) -> Vec<Prior> {
+        let table = match &self.weights {
+            Weights::Manual(w) => w.clone(),
+            Weights::Auto => match Weights::paper(task) {
+                Weights::Manual(w) => w,
+                Weights::Auto => unreachable!(),
+            },
+        };
+        Prior::ALL.into_iter().filter(|p| table.get(p).copied().unwrap_or(0.0) > 0.0).collect()
+    }
+}
+
+// `weights = "auto"` or `weights = { variation = 1.0, ... }` (all six keys).
+impl Serialize for Weights {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        match self {
+            Weights::Auto => s.serialize_str("auto"),
+            Weights::Manual(w) => w.iter().map(|(p, v)| (p.name(), v)).collect::<BTreeMap<_, _>>().serialize(s),
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for Weights {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Weights, D::Error> {
+        #[derive(Deserialize)]
+        #[serde(deny_unknown_fields)]
+        struct Table {
+            variation: f64,
+            slowness: f64,
+            inertia: f64,
+            inertia_abs: f64,
+            conservation: f64,
+            controllability: f64,
+        }
+        struct V;
+        impl<'de> serde::de::Visitor<'de> for V {
+            type Value = Weights;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("\"auto\" or a table of the six prior weights")
+            }
+            fn visit_str<E: serde::de::Error>(self, s: &str) -> std::result::Result<Weights, E> {
+                if s == "auto" { Ok(Weights::Auto) } else { Err(E::invalid_value(serde::de::Unexpected::Str(s), &self)) }
+            }
+            fn visit_map<A: serde::de::MapAccess<'de>>(self, m: A) -> std::result::Result<Weights, A::Error> {
+                let t = Table::deserialize(serde::de::value::MapAccessDeserializer::new(m))?;
+                let w = [t.variation, t.slowness, t.inertia, t.inertia_abs, t.conservation, t.controllability];
+                Ok(Weights::Manual(Prior::ALL.into_iter().zip(w).collect()))
+            }
+        }
+        d.deserialize_any(V)
+    }
+}
+
+// ---------------------------------------------------------------------------------------
+// Data and mini-batches
+
+/// Episodes in memory, split into training and validation sets.
+pub struct TrainData {
+    pub task: Task,
+    pub size: usize,
+    pub train: Vec<Episode>,
+    pub validation: Vec<Episode>,
+}
+
+impl TrainData {
+    pub fn load(dir: &Path, cfg: &TrainConfig) -> Result<TrainData> {
+        let ds = Dataset::open(dir)?;
+        let episodes = ds.read_all()?;
+        TrainData::new(ds.info.collect.task, episodes, cfg).with_context(|| format!("training data {}", dir.display()))
+    }
+
+    pub fn new(task: Task, mut episodes: Vec<Episode>, cfg: &TrainConfig) -> Result<TrainData> {
+        ensure!(!episodes.is_empty(), "no episodes");
+        let size = episodes[0].size;
+        for e in &episodes {
+            ensure!(
+                e.steps >= cfg.sequence_length,
+                "episode {} has {} steps, shorter than train.sequence_length = {}",
+                e.id,
+                e.steps,
+                cfg.sequence_length
+            );
+            ensure!(e.size == size && e.size > 0, "episode {} has images of {} px, others {} px", e.id, e.size, size);
+        }
+        // A seeded shuffle picks the held-out episodes.
+        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x76616c);
+        for i in (1..episodes.len()).rev() {
+            episodes.swap(i, rng.random_range(0..=i));
+        }
+        let n_val = if episodes.len() >= 2 { ((episodes.len() as f64 * cfg.validation_fraction).round() as usize).min(episodes.len() - 1) } else { 0 };
+        let validation = episodes.split_off(episodes.len() - n_val);
+        Ok(TrainData { task, size, train: episodes, validation })
+    }
+}
+
+/// B sequences of T consecutive steps: images (B*T) x 3 x H x W in [0, 1], actions B x T x A.
+pub struct Batch {
+    pub images: Tensor,
+    pub actions: Tensor,
+    pub noise: Tensor,
+}
+
+/// The mini-batch of step `step` is a pure function of (seed, step, stream), so a resumed
+/// run sees exactly the batches the uninterrupted run would have.
+pub fn sample_batch(episodes: &[Episode], cfg: &TrainConfig, stream: u64, step: u64, device: &Device) -> Result<Batch> {
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+    rng.set_stream(stream.wrapping_mul(1 << 40).wrapping_add(step));
+    let (b, t) = (cfg.batch_sequences, cfg.sequence_length);
+    let (size, adim) = (episodes[0].size, episodes[0].action_dim);
+    let frame = size * size;
+    let mut images = vec![0f32; b * t * 3 * frame];
+    let mut actions = Vec::with_capacity(b * t * adim);
+    for s in 0..b {
+        let ep = &episodes[rng.random_range(0..episodes.len())];
+        let start = rng.random_range(0..=ep.steps - t);
+        for k in 0..t {
+            // HWC u8 -> CHW f32 in [0, 1].
+            let src = ep.image(start + k);
+            let dst = &mut images[(s * t + k) * 3 * frame..(s * t + k + 1) * 3 * frame];
+            for (p, px) in src.chunks_exact(3).enumerate() {
+                for c in 0..3 {
+                    dst[c * frame + p] = px[c] as f32 * (1.0 / 255.0);
+                }
+            }
+            actions.extend(ep.action(start + k).iter().map(|&a| a as f32));
+        }
+    }
+    let noise: Vec<f32> = (0..b * t * cfg.state_dim).map(|_| StandardNormal.sample(&mut rng)).collect::<Vec<f32>>();
+    Ok(Batch {
+        images: Tensor::from_vec(images, (b * t, 3, size, size), device)?,
+        actions: Tensor::from_vec(actions, (b, t, adim), device)?,
+        noise: (Tensor::from_vec(noise, (b, t, cfg.state_dim), device)? * cfg.noise_std)?,
+    })
+}
+
+const TRAIN_STREAM: u64 = 1;
+const VALIDATION_STREAM: u64 = 2;
+
+// ---------------------------------------------------------------------------------------
+// One training step
+
+/// Adam (Kingma & Ba), written out so its state can be checkpointed.
+pub struct Adam {
+    pub lr: f64,
+    pub t: u64,
+    pub m: Vec<Tensor>,
+    pub v: Vec<Tensor>,
+}
+
+impl Adam {
+    const B1: f64 = 0.9;
+    const B2: f64 = 0.999;
+    const EPS: f64 = 1e-8;
+
+    pub fn new(params: &[(String, Var)], lr: f64) -> Result<Adam> {
+        let zeros = || params.iter().map(|(_, v)| v.zeros_like()).collect::<candle_core::Result<Vec<_>>>();
+        Ok(Adam { lr, t: 0, m: zeros()?, v: zeros()? })
+    }
+
+    pub fn step(&mut self, params: &[(String, Var)], grads: &GradStore) -> Result<()> {
+        self.t += 1;
+        let (c1, c2) = (1.0 - Self::B1.powi(self.t as i32), 1.0 - Self::B2.powi(self.t as i32));
+        for (i, (_, var)) in params.iter().enumerate() {
+            let Some(g) = grads.get(var) else { continue };
+            self.m[i] = ((&self.m[i] * Self::B1)? + (g * (1.0 - Self::B1))?)?;
+            self.v[i] = ((&self.v[i] * Self::B2)? + (g.sqr()? * (1.0 - Self::B2))?)?;
+            let update = ((&self.m[i] / c1)? / ((&self.v[i] / c2)?.sqrt()? + Self::EPS)?)?;
+            var.set(&(var.as_tensor() - (update * self.lr)?)?)?;
+        }
+        Ok(())
+    }
+}
+
+/// Each active prior's loss on a batch, given alpha. Priors on velocity are skipped while
+/// alpha = 0 (they are identically zero then).
+pub fn losses(enc: &Encoder, batch: &Batch, alpha: f64, active: &[Prior]) -> Result<Vec<(Prior, Tensor)>> {
+    let (b, t, _) = batch.actions.dims3()?;
+    let sp = enc.forward(&batch.images)?.reshape((b, t, enc.shape.state_dim))?;
+    let sp = (sp + &batch.noise)?;
+    let sv = priors::velocity(&sp, alpha)?;
+    let sa = priors::acceleration(&sv)?;
+    let mut out = Vec::new();
+    for &p in active {
+        if p.needs_velocity() && alpha == 0.0 {
+            continue;
+        }
+        let l = match p {
+            Prior::Variation => priors::variation(&sp)?,
+            Prior::Slowness => priors::slowness(&sp)?,
+            Prior::Inertia => priors::inertia(&sa)?,
+            Prior::InertiaAbs => priors::inertia_abs(&sa)?,
+            Prior::Conservation => priors::conservation(&sv)?,
+            Prior::Controllability => priors::controllability(&batch.actions, &sa)?.sum_all()?,
+        };
+        out.push((p, l));
+    }
+    Ok(out)
+}
+
+fn weighted_sum(losses: &[(Prior, Tensor)], weights: &BTreeMap<Prior, f64>) -> Result<Tensor> {
+    let mut total: Option<Tensor> = None;
+    for (p, l) in losses {
+        let w = (l * weights.get(p).copied().unwrap_or(0.0))?;
+        total = Some(match total {
+            None => w,
+            Some(t) => (t + w)?,
+        });
+    }
+    total.context("no active prior")
+}
+
+fn grad_norm(enc: &Encoder, grads: &GradStore) -> Result<f64> {
+    let mut sq = 0.0;
+    for (_, v) in &enc.params {
+        if let Some(g) = grads.get(v) {
+            sq += g.sqr()?.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+        }
+    }
+    Ok(sq.sqrt())
+}
+
+fn scalar(t: &Tensor) -> Result<f64> {
+    Ok(t.to_dtype(DType::F64)?.to_scalar::<f64>()?)
+}
+
+/// One logged row of the training log.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LogRow {
+    pub step: u64,
+    pub phase: u8,
+    pub alpha: f64,
+    pub lr: f64,
+    pub wall_s: f64,
+    pub total: f64,
+    pub val_total: Option<f64>,
+    /// Per prior (in `Prior::ALL` order): loss value, weight and gradient norm; None while
+    /// inactive.
+    pub value: Vec<Option<f64>>,
+    pub weight: Vec<f64>,
+    pub grad_norm: Vec<Option<f64>>,
+}
+
+/// Everything a checkpoint must restore besides tensors.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Progress {
+    pub step: u64,
+    pub phase: u8,
+    pub phase_start: u64,
+    pub best_val: f64,
+    pub evals_since_best: usize,
+    pub weights: BTreeMap<Prior, f64>,
+    pub wall_s: f64,
+    pub done: bool,
+    pub log: Vec<LogRow>,
+}
+
+pub struct Trainer {
+    pub cfg: TrainConfig,
+    pub task: Task,
+    pub enc: Encoder,
+    pub adam: Adam,
+    pub progress: Progress,
+    pub device: Device,
+}
+
+impl Trainer {
+    pub fn new(cfg: TrainConfig, task: Task, image_size: usize, device: Device) -> Result<Trainer> {
+        cfg.validate(task)?;
+        let shape = EncoderShape { image_size, state_dim: cfg.state_dim };
+        let enc = Encoder::new(shape, cfg.seed, DType::F32, &device)?;
+        let adam = Adam::new(&enc.params, cfg.learning_rate)?;
+        let weights = match &cfg.weights {
+            Weights::Manual(w) => w.clone(),
+            // Auto: variation is the reference (weight 1); the others are set when first measured.
+            Weights::Auto => [(Prior::Variation, 1.0)].into_iter().collect(),
+        };
+        let progress = Progress {
+            step: 0,
+            phase: 1,
+            phase_start: 0,
+            best_val: f64::INFINITY,
+            evals_since_best: 0,
+            weights,
+            wall_s: 0.0,
+            done: false,
+            log: Vec::new(),
+        };
+        Ok(Trainer { cfg, task, enc, adam, progress, device })
+    }
+
+    /// alpha at the current step: 0 in phase 1, then a linear ramp to `cfg.alpha`.
+    pub fn alpha(&self) -> f64 {
+        if self.progress.phase == 1 {
+            return 0.0;
+        }
+        let into = (self.progress.step - self.progress.phase_start) as f64;
+        self.cfg.alpha * (into / self.cfg.ramp_steps.max(1) as f64).min(1.0)
+    }
+
+    /// Auto weights: each prior's weight moves (in log space, at `auto_rate`) towards the value
+    /// that makes its weighted gradient norm equal to the variation prior's, the heuristic the
+    /// paper applied by hand.
+    fn auto_weights(&mut self, norms: &BTreeMap<Prior, f64>) {
+        let Some(&reference) = norms.get(&Prior::Variation) else { return };
+        for (&p, &g) in norms {
+            if p == Prior::Variation || g <= 0.0 || !g.is_finite() {
+                continue;
+            }
+            let target = (reference / g).clamp(1e-6, 1e6);
+            let w = self.progress.weights.entry(p).or_insert(target);
+            *w = (w.ln() * (1.0 - self.cfg.auto_rate) + target.ln() * self.cfg.auto_rate).exp();
+        }
+    }
+
+    /// One step: losses, optional per-prior gradient norms, backward of the weighted sum, Adam.
+    pub fn step(&mut self, batch: &Batch, measure: bool) -> Result<LogRow> {
+        let alpha = self.alpha();
+        let active = self.cfg.active(self.task);
+        let ls = losses(&self.enc, batch, alpha, &active)?;
+        for (p, l) in &ls {
+            let v = scalar(l)?;
+            if !v.is_finite() {
+                bail!("step {}: loss '{}' is {v} (alpha {alpha}); lower train.learning_rate or check the data", self.progress.step, p.name());
+            }
+        }
+        let auto = self.cfg.weights == Weights::Auto;
+        let unweighted = ls.iter().any(|(p, _)| !self.progress.weights.contains_key(p));
+        let mut norms = BTreeMap::new();
+        if measure || (auto && unweighted) {
+            for (p, l) in &ls {
+                norms.insert(*p, grad_norm(&self.enc, &l.backward()?)?);
+            }
+            if auto {
+                self.auto_weights(&norms);
+            }
+        }
+        let total = weighted_sum(&ls, &self.progress.weights)?;
+        let total_v = scalar(&total)?;
+        if !total_v.is_finite() {
+            bail!("step {}: total loss is {total_v}", self.progress.step);
+        }
+        let grads = total.backward()?;
+        self.adam.step(&self.enc.params, &grads)?;
+
+        let value = |p: Prior| ls.iter().find(|(q, _)| *q == p).map(|(_, l)| scalar(l)).transpose();
+        Ok(LogRow {
+            step: self.progress.step,
+            phase: self.progress.phase,
+            alpha,
+            lr: self.adam.lr,
+            wall_s: 0.0,
+            total: total_v,
+            val_total: None,
+            value: Prior::ALL.into_iter().map(value).collect::<Result<_>>()?,
+            weight: Prior::ALL.iter().map(|p| self.progress.weights.get(p).copied().unwrap_or(0.0)).collect(),
+            grad_norm: Prior::ALL.iter().map(|p| norms.get(p).copied()).collect(),
+        })
+    }
+
+    /// Validation loss for the convergence test, with fixed reference weights (the manual
+    /// weights, or 1 for every active prior in auto mode) so it only moves when the encoder does.
+    pub fn validation_loss(&self, data: &TrainData) -> Result<f64> {
+        let episodes = if data.validation.is_empty() { &data.train } else { &data.validation };
+        let reference = match &self.cfg.weights {
+            Weights::Manual(w) => w.clone(),
+            Weights::Auto => self.cfg.active(self.task).into_iter().map(|p| (p, 1.0)).collect(),
+        };
+        let mut sum = 0.0;
+        for i in 0..self.cfg.validation_batches {
+            let batch = sample_batch(episodes, &self.cfg, VALIDATION_STREAM, i as u64, &self.device)?;
+            let ls = losses(&self.enc, &batch, self.alpha(), &self.cfg.active(self.task))?;
+            sum += scalar(&weighted_sum(&ls, &reference)?)?;
+        }
+        Ok(sum / self.cfg.validation_batches.max(1) as f64)
+    }
+
+    /// Advances the curriculum after an evaluation; returns true when training is complete.
+    fn converged(&mut self, val: f64) -> bool {
+        let p = &mut self.progress;
+        let c = if p.phase == 1 { &self.cfg.phase1 } else { &self.cfg.phase2 };
+        // In phase 2 the plateau test starts once alpha has reached its final value.
+        let ramp = if p.phase == 2 { self.cfg.ramp_steps as u64 } else { 0 };
+        let into = p.step + 1 - p.phase_start;
+        if into > ramp {
+            if val < p.best_val * (1.0 - c.min_improvement.copysign(p.best_val)) || !p.best_val.is_finite() {
+                p.best_val = val;
+                p.evals_since_best = 0;
+            } else {
+                p.evals_since_best += 1;
+            }
+        }
+        let plateau = into >= c.min_steps as u64 && into > ramp && p.evals_since_best >= c.patience;
+        if plateau || into >= c.max_steps as u64 {
+            if p.phase == 1 {
+                p.phase = 2;
+                p.phase_start = p.step + 1;
+                p.best_val = f64::INFINITY;
+                p.evals_since_best = 0;
+                return false;
+            }
+            return true;
+        }
+        false
+    }
+
+    /// The phase-wise loop. `on_step` sees each logged row (progress display);
+    /// `checkpoint` is called every `checkpoint_every` steps.
+    pub fn run(
+        &mut self,
+        data: &TrainData,
+        mut on_row: impl FnMut(&LogRow),
+        mut checkpoint: impl FnMut(&Trainer) -> Result<()>,
+    ) -> Result<()> {
+        ensure!(data.size == self.enc.shape.image_size, "dataset images are {} px, the model expects {} px", data.size, self.enc.shape.image_size);
+        let start = Instant::now() - std::time::Duration::from_secs_f64(self.progress.wall_s);
+        while !self.progress.done {
+            let step = self.progress.step;
+            let batch = sample_batch(&data.train, &self.cfg, TRAIN_STREAM, step, &self.device)?;
+            // Log (and measure gradient norms) at the first step and every log_every steps;
+            // evaluations fall on logged steps because eval_every is a multiple of log_every.
+            let log_now = step == 0 || (step + 1) % self.cfg.log_every as u64 == 0;
+            let mut row = self.step(&batch, log_now)?;
+            let eval_now = (step + 1) % self.cfg.eval_every as u64 == 0;
+            if eval_now {
+                let val = self.validation_loss(data)?;
+                row.val_total = Some(val);
+                self.progress.done = self.converged(val);
+            } else {
+                // max_steps also ends a phase between evaluations.
+                let c = if self.progress.phase == 1 { &self.cfg.phase1 } else { &self.cfg.phase2 };
+                if step + 1 - self.progress.phase_start >= c.max_steps as u64 {
+                    self.progress.done = self.converged(f64::INFINITY);
+                }
+            }
+            self.progress.step += 1;
+            self.progress.wall_s = start.elapsed().as_secs_f64();
+            if log_now || eval_now {
+                row.wall_s = self.progress.wall_s;
+                on_row(&row);
+                self.progress.log.push(row);
+            }
+            if self.progress.step % self.cfg.checkpoint_every as u64 == 0 && !self.progress.done {
+                checkpoint(self)?;
+            }
+        }
+        Ok(())
+    }
+}
+
+// ---------------------------------------------------------------------------------------
+// Outputs: model.safetensors, config.json, log.parquet, checkpoint.safetensors
+
+pub const MODEL: &str = "model.safetensors";
+pub const CONFIG: &str = "config.json";
+pub const LOG: &str = "log.parquet";
+pub const CHECKPOINT: &str = "checkpoint.safetensors";
+
+/// What `config.json` (and the model's metadata) records.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct TrainRecord {
+    pub format: String,
+    pub task: Task,
+    pub image_size: usize,
+    pub data: String,
+    pub data_collect: serde_json::Value,
+    pub config: TrainConfig,
+    pub versions: BTreeMap<String, String>,
+}
+
+impl Trainer {
+    fn record(&self, data_dir: &Path) -> Result<TrainRecord> {
+        let collect = crate::dataset::read_dataset_info(data_dir).map(|i| serde_json::to_value(i.collect)).unwrap_or(Ok(serde_json::Value::Null))?;
+        Ok(TrainRecord {
+            format: "pve-train/1".into(),
+            task: self.task,
+            image_size: self.enc.shape.image_size,
+            data: data_dir.display().to_string(),
+            data_collect: collect,
+            config: self.cfg.clone(),
+            versions: crate::versions(),
+        })
+    }
+
+    fn metadata(&self, record: &TrainRecord) -> Result<HashMap<String, String>> {
+        let mut m = HashMap::new();
+        m.insert("format".into(), "pve-encoder/1".into());
+        m.insert("image_size".into(), self.enc.shape.image_size.to_string());
+        m.insert("state_dim".into(), self.enc.shape.state_dim.to_string());
+        m.insert("alpha".into(), self.cfg.alpha.to_string());
+        m.insert("task".into(), self.task.name().into());
+        m.insert("seed".into(), self.cfg.seed.to_string());
+        m.insert("input".into(), "N x 3 x H x W float32 RGB in [0, 1]".into());
+        m.insert("record".into(), serde_json::to_string(record)?);
+        Ok(m)
+    }
+
+    pub fn save_checkpoint(&self, path: &Path, record: &TrainRecord) -> Result<()> {
+        let mut tensors = HashMap::new();
+        for (i, (name, var)) in self.enc.params.iter().enumerate() {
+            tensors.insert(format!("param/{name}"), var.as_tensor().clone());
+            tensors.insert(format!("adam_m/{name}"), self.adam.m[i].clone());
+            tensors.insert(format!("adam_v/{name}"), self.adam.v[i].clone());
+        }
+        let mut meta = self.metadata(record)?;
+        meta.insert("progress".into(), serde_json::to_string(&self.progress)?);
+        meta.insert("adam_t".into(), self.adam.t.to_string());
+        save_safetensors(path, &tensors, meta)
+    }
+
+    /// Restores a checkpoint written by the same config (anything else is an error).
+    pub fn load_checkpoint(&mut self, path: &Path, record: &TrainRecord) -> Result<()> {
+        let ctx = || format!("checkpoint {} is missing or corrupt", path.display());
+        let bytes = std::fs::read(path).with_context(ctx)?;
+        let (_, st) = safetensors::SafeTensors::read_metadata(&bytes).with_context(ctx)?;
+        let meta = st.metadata().clone().with_context(ctx)?;
+        let saved: TrainRecord = serde_json::from_str(meta.get("record").with_context(ctx)?).with_context(ctx)?;
+        ensure!(
+            serde_json::to_value(&saved.config)? == serde_json::to_value(&record.config)? && saved.image_size == record.image_size && saved.task == record.task,
+            "checkpoint {} was written with another configuration: remove it or train without --resume",
+            path.display()
+        );
+        let tensors = candle_core::safetensors::load_buffer(&bytes, &self.device).with_context(ctx)?;
+        for (i, (name, var)) in self.enc.params.iter().enumerate() {
+            let get = |k: String| tensors.get(&k).cloned().with_context(|| format!("{}: tensor {k} missing", ctx()));
+            var.set(&get(format!("param/{name}"))?)?;
+            self.adam.m[i] = get(format!("adam_m/{name}"))?;
+            self.adam.v[i] = get(format!("adam_v/{name}"))?;
+        }
+        self.adam.t = meta.get("adam_t").and_then(|t| t.parse().ok()).with_context(ctx)?;
+        self.progress = serde_json::from_str(meta.get("progress").with_context(ctx)?).with_context(ctx)?;
+        Ok(())
+    }
+}
+
+pub struct TrainOptions {
+    pub resume: bool,
+    pub progress: bool,
+}
+
+pub struct TrainReport {
+    pub steps: u64,
+    pub phase1_steps: u64,
+    pub seconds: f64,
+    pub final_val: Option<f64>,
+}
+
+/// `pve train`: data directory in, model directory out (model, config, log).
+pub fn train(data_dir: &Path, out: &Path, cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainReport> {
+    let info = crate::dataset::read_dataset_info(data_dir).or_else(|_| Dataset::open(data_dir).map(|d| d.info))?;
+    let task = info.collect.task;
+    cfg.validate(task)?;
+    prepare_out(out, opts.resume)?;
+    let data = TrainData::load(data_dir, cfg)?;
+    let mut trainer = Trainer::new(cfg.clone(), task, data.size, default_device()?)?;
+    let record = trainer.record(data_dir)?;
+    let ckpt = out.join(CHECKPOINT);
+    if opts.resume && ckpt.exists() {
+        trainer.load_checkpoint(&ckpt, &record)?;
+    } else if opts.resume {
+        bail!("--resume: no checkpoint in {}", out.display());
+    }
+    let bar = progress_bar(opts.progress, cfg);
+    trainer.run(
+        &data,
+        |row| {
+            bar.set_position(row.step);
+            bar.set_message(format!("phase {} alpha {:.2} loss {:.4}", row.phase, row.alpha, row.total));
+        },
+        |t| t.save_checkpoint(&ckpt, &record),
+    )?;
+    bar.finish_and_clear();
+
+    write_log(&out.join(LOG), &trainer.progress.log)?;
+    let tmp = crate::mcap_file::temp_path(&out.join(CONFIG));
+    std::fs::write(&tmp, serde_json::to_string_pretty(&record)? + "\n")?;
+    std::fs::rename(&tmp, out.join(CONFIG))?;
+    // The model is written last: its presence marks a finished training.
+    save_safetensors(&out.join(MODEL), &trainer.enc.tensors(), trainer.metadata(&record)?)?;
+    if ckpt.exists() {
+        std::fs::remove_file(&ckpt)?;
+    }
+    let p = &trainer.progress;
+    Ok(TrainReport {
+        steps: p.step,
+        phase1_steps: if p.phase == 2 { p.phase_start } else { p.step },
+        seconds: p.wall_s,
+        final_val: p.log.iter().rev().find_map(|r| r.val_total),
+    })
+}
+
+fn prepare_out(out: &Path, resume: bool) -> Result<()> {
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create output directory {}", out.display()))?;
+    if !resume {
+        let n = std::fs::read_dir(out)?.count();
+        ensure!(n == 0, "output directory {} is not empty: remove it, choose another --out, or pass --resume", out.display());
+    }
+    Ok(())
+}
+
+pub fn default_device() -> Result<Device> {
+    #[cfg(feature = "cuda")]
+    {
+        return Ok(Device::new_cuda(0)?);
+    }
+    #[allow(unreachable_code)]
+    Ok(Device::Cpu)
+}
+
+fn progress_bar(show: bool, cfg: &TrainConfig) -> indicatif::ProgressBar {
+    if !show {
+        return indicatif::ProgressBar::hidden();
+    }
+    let bar = indicatif::ProgressBar::new((cfg.phase1.max_steps + cfg.phase2.max_steps) as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{spinner} train step {pos} (max {len}) {msg} [{elapsed}]").expect("valid template"),
+    );
+    bar
+}
+
+/// The training log as Parquet: one row per logged step, wide (one column per prior and
+/// quantity), nulls where a prior was inactive or a quantity not measured.
+pub fn write_log(path: &Path, rows: &[LogRow]) -> Result<()> {
+    use arrow_array::{ArrayRef, Float64Array, RecordBatch, UInt8Array, UInt64Array};
+    use std::sync::Arc;
+    let f64s = |f: &dyn Fn(&LogRow) -> Option<f64>| -> ArrayRef { Arc::new(rows.iter().map(f).collect::<Float64Array>()) };
+    let mut cols: Vec<(String, ArrayRef)> = vec![
+        ("step".into(), Arc::new(UInt64Array::from_iter_values(rows.iter().map(|r| r.step)))),
+        ("phase".into(), Arc::new(UInt8Array::from_iter_values(rows.iter().map(|r| r.phase)))),
+        ("alpha".into(), f64s(&|r| Some(r.alpha))),
+        ("lr".into(), f64s(&|r| Some(r.lr))),
+        ("wall_s".into(), f64s(&|r| Some(r.wall_s))),
+        ("total".into(), f64s(&|r| Some(r.total))),
+        ("val_total".into(), f64s(&|r| r.val_total)),
+    ];
+    for (i, p) in Prior::ALL.iter().enumerate() {
+        cols.push((p.name().into(), f64s(&|r| r.value[i])));
+        cols.push((format!("{}_weight", p.name()), f64s(&|r| Some(r.weight[i]))));
+        cols.push((format!("{}_grad_norm", p.name()), f64s(&|r| r.grad_norm[i])));
+    }
+    let batch = RecordBatch::try_from_iter(cols)?;
+    crate::dataset::write_parquet(path, &batch, &[])
+}
+
+/// Reads `log.parquet` back into rows (tests, viz).
+pub fn read_log(path: &Path) -> Result<Vec<BTreeMap<String, Option<f64>>>> {
+    use arrow_array::Array;
+    let file = std::fs::File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
+    let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)?.build()?;
+    let mut rows = Vec::new();
+    for batch in reader {
+        let batch = batch?;
+        let schema = batch.schema();
+        for i in 0..batch.num_rows() {
+            let mut row = BTreeMap::new();
+            for (c, field) in schema.fields().iter().enumerate() {
+                let col = arrow_cast(batch.column(c))?;
+                row.insert(field.name().clone(), if col.is_null(i) { None } else { Some(col.value(i)) });
+            }
+            rows.push(row);
+        }
+    }
+    Ok(rows)
+}
+
+fn arrow_cast(a: &arrow_array::ArrayRef) -> Result<arrow_array::Float64Array> {
+    use arrow_array::Array;
+    use arrow_array::cast::AsArray;
+    use arrow_array::types::{Float64Type, UInt8Type, UInt64Type};
+    Ok(match a.data_type() {
+        arrow_schema::DataType::Float64 => a.as_primitive::<Float64Type>().clone(),
+        arrow_schema::DataType::UInt64 => a.as_primitive::<UInt64Type>().iter().map(|v| v.map(|x| x as f64)).collect(),
+        arrow_schema::DataType::UInt8 => a.as_primitive::<UInt8Type>().iter().map(|v| v.map(|x| x as f64)).collect(),
+        t => bail!("unexpected column type {t}"),
+    })
+}
+
+/// For `pve train` without a pipeline: where the model goes by default.
+pub fn default_out(data_dir: &Path) -> PathBuf {
+    data_dir.with_file_name("train")
+}
