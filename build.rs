@@ -10,19 +10,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mj = manifest.join("third_party/mujoco-3.17.0/lib");
     println!("cargo::rustc-link-arg=-Wl,-rpath,{}", mj.display());
 
-    let protos = [
-        "schemas/pve/episode.proto",
-        "schemas/foxglove/RawImage.proto",
-    ];
+    let protos = ["schemas/pve/episode.proto", "schemas/foxglove/RawImage.proto"];
     for p in &protos {
         println!("cargo::rerun-if-changed={p}");
     }
     let fds = protox::compile(protos, ["schemas"])?;
     let out = PathBuf::from(std::env::var("OUT_DIR")?);
-    std::fs::write(
-        out.join("descriptors.bin"),
-        prost::Message::encode_to_vec(&fds),
-    )?;
+    std::fs::write(out.join("descriptors.bin"), prost::Message::encode_to_vec(&fds))?;
     prost_build::Config::new().compile_fds(fds)?;
 
     // Per-stage code hashes: a pipeline stage reruns when a file it depends on changes.
@@ -41,8 +35,18 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "schemas/foxglove/RawImage.proto",
         "Cargo.lock",
     ];
+    let train_files = [
+        "src/encoder.rs",
+        "src/priors.rs",
+        "src/train.rs",
+        "src/dataset.rs",
+        "src/mcap_file.rs",
+        "src/episode.rs",
+        "src/proto.rs",
+        "Cargo.lock",
+    ];
     let mut consts = String::new();
-    for (name, files) in [("COLLECT", &collect_files[..])] {
+    for (name, files) in [("COLLECT", &collect_files[..]), ("TRAIN", &train_files[..])] {
         let mut h = Sha256::new();
         for f in files {
             println!("cargo::rerun-if-changed={f}");

@@ -14,7 +14,7 @@ MUJOCO_WHEEL_SHA256=d66928d86a2d1b601bbaa4dc11db50214d17d5301bb8afd84721313b67ff
 MUJOCO_SO_SHA256=23496b023ee80fb61ab71167e94bc649f9941710fde96b18bb8204fb332523ad
 MJ_DIR="$ROOT/third_party/mujoco-$MUJOCO_VERSION/lib"
 APT_PACKAGES="libegl1 libegl-mesa0 libgl1-mesa-dri"
-PY_TEST_PACKAGES="mcap==1.6.0 mcap-protobuf-support==0.6.0 polars==2.2.0"
+PY_TEST_PACKAGES="mcap==1.6.0 mcap-protobuf-support==0.6.0 polars==2.2.0 numpy==2.4.6 safetensors==0.8.0"
 
 say() { echo "[setup] $*" >&2; }
 

@@ -26,13 +26,7 @@ pub fn collect_bench(args: &CollectArgs, max_workers: usize) -> Result<String> {
     let mut sim = Simulator::with_camera(args.task, &args.camera, args.size as usize)?;
     let t = Instant::now();
     for id in 0..args.episodes {
-        std::hint::black_box(episode::record(
-            &mut sim,
-            args.seed,
-            id,
-            args.steps as usize,
-            args.size as usize,
-        )?);
+        std::hint::black_box(episode::record(&mut sim, args.seed, id, args.steps as usize, args.size as usize)?);
     }
     let raw = frames as f64 / t.elapsed().as_secs_f64();
     let _ = writeln!(out, "  sim+render only, 1 thread: {raw:>8.0} frames/s");
@@ -44,19 +38,12 @@ pub fn collect_bench(args: &CollectArgs, max_workers: usize) -> Result<String> {
     let mut one = 0.0;
     for workers in counts {
         let dir = scratch_dir(workers);
-        let opts = CollectOptions {
-            workers,
-            shard: None,
-            progress: false,
-        };
+        let opts = CollectOptions { workers, shard: None, progress: false };
         let result = collect::collect(args, &dir, &opts).and_then(|report| {
             // Reading back is what every later stage pays: time the library reader too.
             let t = Instant::now();
             let n = Dataset::open(&dir)?.read_all()?.len() * args.steps as usize;
-            Ok((
-                report.frames_per_second(),
-                n as f64 / t.elapsed().as_secs_f64(),
-            ))
+            Ok((report.frames_per_second(), n as f64 / t.elapsed().as_secs_f64()))
         });
         let _ = std::fs::remove_dir_all(&dir);
         let (fps, read_fps) = result?;
@@ -69,10 +56,7 @@ pub fn collect_bench(args: &CollectArgs, max_workers: usize) -> Result<String> {
             fps / raw,
             fps / one
         );
-        let _ = writeln!(
-            out,
-            "  read back, 1 thread:       {read_fps:>8.0} frames/s  (decode + checks)"
-        );
+        let _ = writeln!(out, "  read back, 1 thread:       {read_fps:>8.0} frames/s  (decode + checks)");
     }
     Ok(out)
 }

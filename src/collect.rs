@@ -51,16 +51,8 @@ impl CollectArgs {
 
     pub fn validate(&self) -> Result<()> {
         self.task.camera(&self.camera)?;
-        ensure!(
-            (1..=10_000_000).contains(&self.episodes),
-            "episodes = {}: expected 1 to 10000000",
-            self.episodes
-        );
-        ensure!(
-            (2..=100_000).contains(&self.steps),
-            "steps = {}: expected 2 to 100000",
-            self.steps
-        );
+        ensure!((1..=10_000_000).contains(&self.episodes), "episodes = {}: expected 1 to 10000000", self.episodes);
+        ensure!((2..=100_000).contains(&self.steps), "steps = {}: expected 2 to 100000", self.steps);
         sim::check_size(self.size as usize)?;
         ensure!(
             (1..=100_000).contains(&self.episodes_per_file),
@@ -94,10 +86,7 @@ impl Shard {
         (k * f / n) as u32..((k + 1) * f / n) as u32
     }
     fn part_name(&self) -> String {
-        format!(
-            "manifest-part-{:05}-of-{:05}.parquet",
-            self.index, self.count
-        )
+        format!("manifest-part-{:05}-of-{:05}.parquet", self.index, self.count)
     }
 }
 
@@ -106,10 +95,7 @@ impl FromStr for Shard {
     fn from_str(s: &str) -> Result<Shard> {
         let bad = || anyhow::anyhow!("shard '{s}': expected K/N with 0 <= K < N, e.g. 0/4");
         let (k, n) = s.split_once('/').ok_or_else(bad)?;
-        let (index, count): (u32, u32) = (
-            k.trim().parse().map_err(|_| bad())?,
-            n.trim().parse().map_err(|_| bad())?,
-        );
+        let (index, count): (u32, u32) = (k.trim().parse().map_err(|_| bad())?, n.trim().parse().map_err(|_| bad())?);
         ensure!(count >= 1 && index < count, bad());
         Ok(Shard { index, count })
     }
@@ -123,14 +109,8 @@ pub struct CollectOptions {
 
 impl Default for CollectOptions {
     fn default() -> Self {
-        let workers = std::thread::available_parallelism()
-            .map(|n| n.get())
-            .unwrap_or(1);
-        CollectOptions {
-            workers,
-            shard: None,
-            progress: false,
-        }
+        let workers = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+        CollectOptions { workers, shard: None, progress: false }
     }
 }
 
@@ -178,19 +158,12 @@ pub fn collect(args: &CollectArgs, out: &Path, opts: &CollectOptions) -> Result<
             let (next, abort, work) = (&next, &abort, &work);
             s.spawn(move || {
                 let run = || -> Result<()> {
-                    let mut sim =
-                        Simulator::with_camera(args.task, &args.camera, args.size as usize)?;
+                    let mut sim = Simulator::with_camera(args.task, &args.camera, args.size as usize)?;
                     while !abort.load(Ordering::Relaxed) {
                         let Some(&id) = work.get(next.fetch_add(1, Ordering::Relaxed)) else {
                             break;
                         };
-                        let ep = episode::record(
-                            &mut sim,
-                            args.seed,
-                            id,
-                            args.steps as usize,
-                            args.size as usize,
-                        )?;
+                        let ep = episode::record(&mut sim, args.seed, id, args.steps as usize, args.size as usize)?;
                         if tx.send(Ok(ep)).is_err() {
                             break;
                         }
@@ -232,11 +205,7 @@ pub fn collect(args: &CollectArgs, out: &Path, opts: &CollectOptions) -> Result<
         Ok(())
     })?;
     bar.finish_and_clear();
-    ensure!(
-        written == files.len(),
-        "internal error: wrote {written} of {} files",
-        files.len()
-    );
+    ensure!(written == files.len(), "internal error: wrote {written} of {} files", files.len());
 
     let rows: Vec<ManifestRow> = work
         .iter()
@@ -269,13 +238,7 @@ pub fn collect(args: &CollectArgs, out: &Path, opts: &CollectOptions) -> Result<
     })
 }
 
-fn write_file(
-    out: &Path,
-    args: &CollectArgs,
-    f: u32,
-    eps: &[Episode],
-    info: &DatasetInfo,
-) -> Result<()> {
+fn write_file(out: &Path, args: &CollectArgs, f: u32, eps: &[Episode], info: &DatasetInfo) -> Result<()> {
     let range = args.file_episodes(f);
     let nq = eps.first().map_or(0, |e| e.nq);
     let nv = eps.first().map_or(0, |e| e.nv);
@@ -304,8 +267,7 @@ fn prepare_out_dir(out: &Path, info: &DatasetInfo, shard: Option<Shard>) -> Resu
     if out.exists() && !out.is_dir() {
         bail!("output {} exists and is not a directory", out.display());
     }
-    std::fs::create_dir_all(out)
-        .with_context(|| format!("cannot create output directory {}", out.display()))?;
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create output directory {}", out.display()))?;
     let entries: Vec<String> = std::fs::read_dir(out)
         .with_context(|| format!("cannot list output directory {}", out.display()))?
         .filter_map(|e| e.ok())
@@ -368,11 +330,9 @@ fn progress_bar(show: bool, frames: u64) -> ProgressBar {
     }
     let bar = ProgressBar::new(frames);
     bar.set_style(
-        ProgressStyle::with_template(
-            "{spinner} collect [{bar:30}] {pos}/{len} frames {per_sec} eta {eta}",
-        )
-        .expect("valid template")
-        .progress_chars("=> "),
+        ProgressStyle::with_template("{spinner} collect [{bar:30}] {pos}/{len} frames {per_sec} eta {eta}")
+            .expect("valid template")
+            .progress_chars("=> "),
     );
     bar
 }

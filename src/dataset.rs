@@ -64,10 +64,8 @@ fn manifest_schema() -> Arc<Schema> {
 /// Writes a manifest atomically; `info` goes into the Parquet key-value metadata as JSON.
 pub fn write_manifest(path: &Path, rows: &[ManifestRow], info: &DatasetInfo) -> Result<()> {
     let schema = manifest_schema();
-    let col_u32 =
-        |f: fn(&ManifestRow) -> u32| Arc::new(UInt32Array::from_iter_values(rows.iter().map(f)));
-    let col_str =
-        |f: fn(&ManifestRow) -> &str| Arc::new(StringArray::from_iter_values(rows.iter().map(f)));
+    let col_u32 = |f: fn(&ManifestRow) -> u32| Arc::new(UInt32Array::from_iter_values(rows.iter().map(f)));
+    let col_str = |f: fn(&ManifestRow) -> &str| Arc::new(StringArray::from_iter_values(rows.iter().map(f)));
     let batch = RecordBatch::try_new(
         schema.clone(),
         vec![
@@ -110,18 +108,12 @@ pub fn write_parquet(path: &Path, batch: &RecordBatch, metadata: &[(String, Stri
 pub fn read_manifest(path: &Path) -> Result<Vec<ManifestRow>> {
     let ctx = || format!("{}: not a valid pve manifest", path.display());
     let file = File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
-    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
-        .with_context(ctx)?
-        .build()
-        .with_context(ctx)?;
+    let reader = ParquetRecordBatchReaderBuilder::try_new(file).with_context(ctx)?.build().with_context(ctx)?;
     let mut rows = Vec::new();
     for batch in reader {
         let batch = batch.with_context(ctx)?;
         let col = |name: &str| -> Result<&dyn Array> {
-            Ok(batch
-                .column_by_name(name)
-                .with_context(|| format!("{}: column '{name}' missing", ctx()))?
-                .as_ref())
+            Ok(batch.column_by_name(name).with_context(|| format!("{}: column '{name}' missing", ctx()))?.as_ref())
         };
         fn typed<'a, T: 'static>(a: &'a dyn Array, name: &str) -> Result<&'a T> {
             a.as_any()
@@ -152,10 +144,8 @@ pub fn read_manifest(path: &Path) -> Result<Vec<ManifestRow>> {
 
 pub fn read_dataset_info(dir: &Path) -> Result<DatasetInfo> {
     let path = dir.join(DATASET_JSON);
-    let text = std::fs::read_to_string(&path)
-        .with_context(|| format!("cannot read {}", path.display()))?;
-    serde_json::from_str(&text)
-        .with_context(|| format!("{}: not a valid pve dataset.json", path.display()))
+    let text = std::fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{}: not a valid pve dataset.json", path.display()))
 }
 
 /// A complete dataset on disk.
@@ -186,11 +176,7 @@ impl Dataset {
             manifest.len(),
             info.collect.episodes
         );
-        Ok(Dataset {
-            dir: dir.to_path_buf(),
-            info,
-            manifest,
-        })
+        Ok(Dataset { dir: dir.to_path_buf(), info, manifest })
     }
 
     /// Episode files in order, each listed once.
@@ -202,12 +188,10 @@ impl Dataset {
 
     /// Streams the episodes file by file, checking each file against the manifest.
     pub fn episodes(&self) -> impl Iterator<Item = Result<Episode>> + '_ {
-        self.files()
-            .into_iter()
-            .flat_map(move |path| match self.read_file(&path) {
-                Ok((_, eps)) => eps.into_iter().map(Ok).collect::<Vec<_>>(),
-                Err(e) => vec![Err(e)],
-            })
+        self.files().into_iter().flat_map(move |path| match self.read_file(&path) {
+            Ok((_, eps)) => eps.into_iter().map(Ok).collect::<Vec<_>>(),
+            Err(e) => vec![Err(e)],
+        })
     }
 
     pub fn read_file(&self, path: &Path) -> Result<(FileInfo, Vec<Episode>)> {

@@ -130,7 +130,13 @@ impl Encoder {
         let mut enc = Encoder::new(shape, 0, DType::F32, device)?;
         for (name, var) in &enc.params {
             let t = tensors.get(name).with_context(|| format!("{}: tensor '{name}' missing", ctx()))?;
-            ensure!(t.dims() == var.dims(), "{}: tensor '{name}' has shape {:?}, expected {:?}", ctx(), t.dims(), var.dims());
+            ensure!(
+                t.dims() == var.dims(),
+                "{}: tensor '{name}' has shape {:?}, expected {:?}",
+                ctx(),
+                t.dims(),
+                var.dims()
+            );
             var.set(&t.to_dtype(DType::F32)?)?;
         }
         enc.shape = shape;
@@ -139,13 +145,24 @@ impl Encoder {
 }
 
 /// Writes tensors with string metadata as safetensors, atomically (temp name, then rename).
-pub fn save_safetensors(path: &Path, tensors: &HashMap<String, Tensor>, metadata: HashMap<String, String>) -> Result<()> {
-    let tmp = crate::mcap_file::temp_path(path);
+/// The header is rewritten with sorted keys: safetensors emits its metadata map in hash order,
+/// and the same model must give the same bytes.
+pub fn save_safetensors(
+    path: &Path,
+    tensors: &HashMap<String, Tensor>,
+    metadata: HashMap<String, String>,
+) -> Result<()> {
     let mut sorted: Vec<(&String, &Tensor)> = tensors.iter().collect();
     sorted.sort_by_key(|(n, _)| *n);
-    let r = safetensors::serialize_to_file(sorted, Some(metadata), &tmp)
-        .map_err(|e| anyhow::anyhow!("{e}"))
-        .and_then(|()| std::fs::rename(&tmp, path).map_err(Into::into));
+    let mut bytes = safetensors::serialize(sorted, Some(metadata)).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let n = u64::from_le_bytes(bytes[..8].try_into()?) as usize;
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n])?; // maps sort their keys
+    let canonical = serde_json::to_vec(&header)?;
+    ensure!(canonical.len() <= n, "safetensors header grew when sorted");
+    bytes[8..8 + n].fill(b' ');
+    bytes[8..8 + canonical.len()].copy_from_slice(&canonical);
+    let tmp = crate::mcap_file::temp_path(path);
+    let r = std::fs::write(&tmp, &bytes).and_then(|()| std::fs::rename(&tmp, path));
     if r.is_err() {
         let _ = std::fs::remove_file(&tmp);
     }

@@ -60,13 +60,7 @@ pub fn episode_rng(seed: u64, episode: u32) -> ChaCha8Rng {
 
 /// Records one episode: random start (positions and velocities), then uniform random actions
 /// held for each control step. Renders only if the simulator has a camera.
-pub fn record(
-    sim: &mut Simulator,
-    seed: u64,
-    id: u32,
-    steps: usize,
-    size: usize,
-) -> anyhow::Result<Episode> {
+pub fn record(sim: &mut Simulator, seed: u64, id: u32, steps: usize, size: usize) -> anyhow::Result<Episode> {
     let task = sim.task();
     let mut rng = episode_rng(seed, id);
     let (qpos0, qvel0) = task.random_start(&mut rng);

@@ -29,11 +29,7 @@ pub fn inspect(path: &Path) -> Result<String> {
 fn header(out: &mut String, path: &Path, info: &FileInfo, eps: &[Episode], files: usize) {
     let frames: usize = eps.iter().map(|e| e.steps).sum();
     let _ = writeln!(out, "{}", path.display());
-    let _ = writeln!(
-        out,
-        "  task {}  camera {}  image {}x{} rgb8",
-        info.task, info.camera, info.size, info.size
-    );
+    let _ = writeln!(out, "  task {}  camera {}  image {}x{} rgb8", info.task, info.camera, info.size, info.size);
     let _ = writeln!(
         out,
         "  episodes {}  steps {}  frames {}  files {}  seed {}",
@@ -60,14 +56,9 @@ fn header(out: &mut String, path: &Path, info: &FileInfo, eps: &[Episode], files
 }
 
 fn ranges(out: &mut String, info: &FileInfo, eps: &[Episode]) {
-    let _ = writeln!(
-        out,
-        "  {:<14} {:>10} {:>10} {:>10} {:>10}",
-        "value", "min", "mean", "max", "std"
-    );
+    let _ = writeln!(out, "  {:<14} {:>10} {:>10} {:>10} {:>10}", "value", "min", "mean", "max", "std");
     let mut row = |name: &str, values: &mut dyn Iterator<Item = f64>| {
-        let (mut n, mut sum, mut sq, mut lo, mut hi) =
-            (0usize, 0.0, 0.0, f64::INFINITY, f64::NEG_INFINITY);
+        let (mut n, mut sum, mut sq, mut lo, mut hi) = (0usize, 0.0, 0.0, f64::INFINITY, f64::NEG_INFINITY);
         for v in values {
             n += 1;
             sum += v;
@@ -77,35 +68,16 @@ fn ranges(out: &mut String, info: &FileInfo, eps: &[Episode]) {
         }
         let mean = sum / n.max(1) as f64;
         let std = (sq / n.max(1) as f64 - mean * mean).max(0.0).sqrt();
-        let _ = writeln!(
-            out,
-            "  {name:<14} {lo:>10.4} {mean:>10.4} {hi:>10.4} {std:>10.4}"
-        );
+        let _ = writeln!(out, "  {name:<14} {lo:>10.4} {mean:>10.4} {hi:>10.4} {std:>10.4}");
     };
-    row(
-        "reward",
-        &mut eps.iter().flat_map(|e| e.rewards.iter().copied()),
-    );
+    row("reward", &mut eps.iter().flat_map(|e| e.rewards.iter().copied()));
     for d in 0..info.task.action_dim() {
-        row(
-            &format!("action[{d}]"),
-            &mut eps
-                .iter()
-                .flat_map(|e| (0..e.steps).map(move |t| e.action(t)[d])),
-        );
+        row(&format!("action[{d}]"), &mut eps.iter().flat_map(|e| (0..e.steps).map(move |t| e.action(t)[d])));
     }
     for (i, name) in info.task.target_names().iter().enumerate() {
-        row(
-            name,
-            &mut eps
-                .iter()
-                .flat_map(|e| (0..e.steps).map(move |t| e.target(t)[i])),
-        );
+        row(name, &mut eps.iter().flat_map(|e| (0..e.steps).map(move |t| e.target(t)[i])));
     }
-    row(
-        "pixel",
-        &mut eps.iter().flat_map(|e| e.images.iter().map(|&p| p as f64)),
-    );
+    row("pixel", &mut eps.iter().flat_map(|e| e.images.iter().map(|&p| p as f64)));
 }
 
 /// A contact sheet: one row per episode (the first `rows`), one column per step, as a PNG, so
@@ -136,8 +108,7 @@ pub fn contact_sheet(path: &Path, png_path: &Path, rows: usize) -> Result<()> {
 
 pub fn write_png(path: &Path, w: usize, h: usize, rgb: &[u8]) -> Result<()> {
     use anyhow::Context;
-    let file =
-        std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
+    let file = std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
     let mut enc = png::Encoder::new(std::io::BufWriter::new(file), w as u32, h as u32);
     enc.set_color(png::ColorType::Rgb);
     enc.set_depth(png::BitDepth::Eight);

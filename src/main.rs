@@ -10,11 +10,7 @@ use pve::runner::{self, RunOptions, Runner};
 use pve::task::Task;
 
 #[derive(Parser)]
-#[command(
-    name = "pve",
-    version,
-    about = "Position-Velocity Encoders: state representations from pixels"
-)]
+#[command(name = "pve", version, about = "Position-Velocity Encoders: state representations from pixels")]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -24,6 +20,24 @@ struct Cli {
 enum Command {
     /// Collect random-start, random-policy episodes of a task as rendered MCAP files.
     Collect(CollectCmd),
+    /// Train a position-velocity encoder on a collected dataset (no labels used).
+    Train {
+        /// A dataset directory written by `pve collect`.
+        #[arg(long)]
+        data: PathBuf,
+        /// Output directory for model.safetensors, config.json and log.parquet.
+        #[arg(long)]
+        out: PathBuf,
+        /// A TOML file of training settings (the keys of a pipeline's [train] section).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Seed (overrides the config file's).
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Continue from the checkpoint in --out.
+        #[arg(long)]
+        resume: bool,
+    },
     /// Summarise a dataset directory or one episode .mcap file.
     Inspect {
         /// A dataset directory (with manifest.parquet) or an episodes-NNNNN.mcap file.
@@ -127,10 +141,7 @@ impl DataArgs {
     fn resolve(&self) -> CollectArgs {
         CollectArgs {
             task: self.task,
-            camera: self
-                .camera
-                .clone()
-                .unwrap_or_else(|| self.task.default_camera().into()),
+            camera: self.camera.clone().unwrap_or_else(|| self.task.default_camera().into()),
             episodes: self.episodes,
             steps: self.steps,
             size: self.size,
@@ -203,11 +214,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Collect(c) => {
             let args = c.data.resolve();
-            let mut opts = CollectOptions {
-                shard: c.shard,
-                progress: std::io::stderr().is_terminal(),
-                ..Default::default()
-            };
+            let mut opts =
+                CollectOptions { shard: c.shard, progress: std::io::stderr().is_terminal(), ..Default::default() };
             if let Some(w) = c.workers {
                 opts.workers = w;
             }
@@ -221,18 +229,33 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 r.files,
                 r.seconds,
                 r.frames_per_second(),
-                if r.complete {
-                    ""
-                } else {
-                    " (shard done; manifest waits for the other shards)"
-                }
+                if r.complete { "" } else { " (shard done; manifest waits for the other shards)" }
             );
         }
-        Command::Inspect {
-            path,
-            sheet,
-            sheet_rows,
-        } => {
+        Command::Train { data, out, config, seed, resume } => {
+            let mut cfg: pve::train::TrainConfig = match &config {
+                Some(path) => {
+                    let text = std::fs::read_to_string(path)
+                        .map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))?;
+                    toml::from_str(&text).map_err(|e| anyhow::anyhow!("in {}: {e}", path.display()))?
+                }
+                None => Default::default(),
+            };
+            if let Some(s) = seed {
+                cfg.seed = s;
+            }
+            let progress = std::io::stderr().is_terminal();
+            let r = pve::train::train(&data, &out, &cfg, &pve::train::TrainOptions { resume, progress })?;
+            println!(
+                "train: {} steps ({} in phase 1) in {:.1} s, validation loss {:.4}; model in {}",
+                r.steps,
+                r.phase1_steps,
+                r.seconds,
+                r.final_val.unwrap_or(f64::NAN),
+                out.join(pve::train::MODEL).display()
+            );
+        }
+        Command::Inspect { path, sheet, sheet_rows } => {
             print!("{}", pve::inspect::inspect(&path)?);
             if let Some(png) = sheet {
                 pve::inspect::contact_sheet(&path, &png, sheet_rows)?;
@@ -258,17 +281,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let runner = Runner::new(&file, &root.resolve())?;
             let status = runner.status();
             if json {
-                let v: Vec<_> = status
-                    .iter()
-                    .map(|(s, f)| serde_json::json!({ "stage": s.name(), "status": f.label() }))
-                    .collect();
+                let v: Vec<_> =
+                    status.iter().map(|(s, f)| serde_json::json!({ "stage": s.name(), "status": f.label() })).collect();
                 println!("{}", serde_json::to_string_pretty(&v)?);
             } else {
-                println!(
-                    "experiment {} ({})",
-                    runner.pipeline.experiment,
-                    runner.dir.display()
-                );
+                println!("experiment {} ({})", runner.pipeline.experiment, runner.dir.display());
                 for (s, f) in status {
                     println!("  {:<14} {}", s.name(), f.label());
                 }

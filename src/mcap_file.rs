@@ -75,10 +75,7 @@ impl FileInfo {
             ("targets", t.target_names().join(",")),
             ("physics_timestep", self.physics_timestep.to_string()),
             ("substeps", t.substeps().to_string()),
-            (
-                "control_dt",
-                (self.physics_timestep * t.substeps() as f64).to_string(),
-            ),
+            ("control_dt", (self.physics_timestep * t.substeps() as f64).to_string()),
             ("pve_version", self.pve_version.clone()),
             ("mujoco_version", self.mujoco_version.clone()),
         ];
@@ -86,19 +83,12 @@ impl FileInfo {
     }
 
     fn from_map(m: &BTreeMap<String, String>) -> Result<FileInfo> {
-        let get = |k: &str| {
-            m.get(k)
-                .with_context(|| format!("metadata 'pve' lacks key '{k}'"))
-        };
+        let get = |k: &str| m.get(k).with_context(|| format!("metadata 'pve' lacks key '{k}'"));
         fn parse<T: std::str::FromStr>(k: &str, v: &str) -> Result<T> {
-            v.parse()
-                .map_err(|_| anyhow::anyhow!("metadata 'pve' key '{k}': cannot parse '{v}'"))
+            v.parse().map_err(|_| anyhow::anyhow!("metadata 'pve' key '{k}': cannot parse '{v}'"))
         }
         let format = get("format")?;
-        ensure!(
-            format == FORMAT,
-            "metadata 'pve': format '{format}', expected '{FORMAT}'"
-        );
+        ensure!(format == FORMAT, "metadata 'pve': format '{format}', expected '{FORMAT}'");
         let num = |k: &str| -> Result<u64> { parse(k, get(k)?) };
         let info = FileInfo {
             task: get("task")?.parse()?,
@@ -124,19 +114,15 @@ impl FileInfo {
 /// Where a file is written before it is complete: a hidden name in the same directory, so the
 /// final rename is atomic and an interrupted write never looks like an episode file.
 pub fn temp_path(path: &Path) -> PathBuf {
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     path.with_file_name(format!(".{name}.tmp-{}", std::process::id()))
 }
 
 /// Writes `episodes` (consecutive ids from `info.first_episode`) to `path`, atomically.
 pub fn write(path: &Path, info: &FileInfo, episodes: &[Episode]) -> Result<()> {
     let tmp = temp_path(path);
-    let result = write_to(&tmp, info, episodes).and_then(|()| {
-        std::fs::rename(&tmp, path).with_context(|| format!("renaming into {}", path.display()))
-    });
+    let result = write_to(&tmp, info, episodes)
+        .and_then(|()| std::fs::rename(&tmp, path).with_context(|| format!("renaming into {}", path.display())));
     if result.is_err() {
         let _ = std::fs::remove_file(&tmp);
     }
@@ -145,16 +131,11 @@ pub fn write(path: &Path, info: &FileInfo, episodes: &[Episode]) -> Result<()> {
 
 fn write_to(path: &Path, info: &FileInfo, episodes: &[Episode]) -> Result<()> {
     let file = File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
-    let mut w = WriteOptions::new()
-        .compression(Some(Compression::Zstd))
-        .create(BufWriter::with_capacity(1 << 20, file))?;
+    let mut w =
+        WriteOptions::new().compression(Some(Compression::Zstd)).create(BufWriter::with_capacity(1 << 20, file))?;
     let task = info.task;
 
-    let image_schema = w.add_schema(
-        "foxglove.RawImage",
-        "protobuf",
-        &descriptor_set("foxglove/RawImage.proto"),
-    )?;
+    let image_schema = w.add_schema("foxglove.RawImage", "protobuf", &descriptor_set("foxglove/RawImage.proto"))?;
     let episode_fds = descriptor_set("pve/episode.proto");
     let state_schema = w.add_schema("pve.State", "protobuf", &episode_fds)?;
     let action_schema = w.add_schema("pve.Action", "protobuf", &episode_fds)?;
@@ -163,49 +144,26 @@ fn write_to(path: &Path, info: &FileInfo, episodes: &[Episode]) -> Result<()> {
         kv.iter().map(|(k, v)| (k.to_string(), v.clone())).collect()
     };
     let (lo, hi) = task.action_bounds();
-    let image_ch = w.add_channel(
-        image_schema,
-        &camera_topic(&info.camera),
-        "protobuf",
-        &BTreeMap::new(),
-    )?;
-    let state_ch = w.add_channel(
-        state_schema,
-        STATE_TOPIC,
-        "protobuf",
-        &meta(&[("targets", task.target_names().join(","))]),
-    )?;
+    let image_ch = w.add_channel(image_schema, &camera_topic(&info.camera), "protobuf", &BTreeMap::new())?;
+    let state_ch =
+        w.add_channel(state_schema, STATE_TOPIC, "protobuf", &meta(&[("targets", task.target_names().join(","))]))?;
     let action_ch = w.add_channel(
         action_schema,
         ACTION_TOPIC,
         "protobuf",
-        &meta(&[
-            ("bounds", format!("{lo},{hi}")),
-            ("dim", task.action_dim().to_string()),
-        ]),
+        &meta(&[("bounds", format!("{lo},{hi}")), ("dim", task.action_dim().to_string())]),
     )?;
     let reward_ch = w.add_channel(reward_schema, REWARD_TOPIC, "protobuf", &BTreeMap::new())?;
 
     let dt = info.control_dt_ns();
     let mut buf = Vec::new();
     for (i, ep) in episodes.iter().enumerate() {
-        ensure!(
-            ep.id == info.first_episode + i as u32,
-            "episode ids must be consecutive"
-        );
-        ensure!(
-            ep.steps == info.steps && ep.size == info.size,
-            "episode {} has another shape",
-            ep.id
-        );
+        ensure!(ep.id == info.first_episode + i as u32, "episode ids must be consecutive");
+        ensure!(ep.steps == info.steps && ep.size == info.size, "episode {} has another shape", ep.id);
         for t in 0..ep.steps {
             let log_time = (ep.id as u64 * ep.steps as u64 + t as u64) * dt;
-            let header = |channel_id| MessageHeader {
-                channel_id,
-                sequence: t as u32,
-                log_time,
-                publish_time: log_time,
-            };
+            let header =
+                |channel_id| MessageHeader { channel_id, sequence: t as u32, log_time, publish_time: log_time };
             let (episode, step) = (ep.id, t as u32);
             let image = foxglove::RawImage {
                 timestamp: Some(prost_types::Timestamp {
@@ -231,32 +189,11 @@ fn write_to(path: &Path, info: &FileInfo, episodes: &[Episode]) -> Result<()> {
                 targets: ep.target(t).to_vec(),
             };
             put(&mut w, &mut buf, &header(state_ch), &state)?;
-            put(
-                &mut w,
-                &mut buf,
-                &header(action_ch),
-                &pve::Action {
-                    episode,
-                    step,
-                    values: ep.action(t).to_vec(),
-                },
-            )?;
-            put(
-                &mut w,
-                &mut buf,
-                &header(reward_ch),
-                &pve::Reward {
-                    episode,
-                    step,
-                    value: ep.rewards[t],
-                },
-            )?;
+            put(&mut w, &mut buf, &header(action_ch), &pve::Action { episode, step, values: ep.action(t).to_vec() })?;
+            put(&mut w, &mut buf, &header(reward_ch), &pve::Reward { episode, step, value: ep.rewards[t] })?;
         }
     }
-    w.write_metadata(&Metadata {
-        name: METADATA_NAME.into(),
-        metadata: info.to_map(),
-    })?;
+    w.write_metadata(&Metadata { name: METADATA_NAME.into(), metadata: info.to_map() })?;
     w.finish()?;
     let file = w.into_inner().into_inner().map_err(|e| e.into_error())?;
     file.sync_all()?;
@@ -288,10 +225,7 @@ pub fn read_info(path: &Path) -> Result<FileInfo> {
 }
 
 fn info_of(buf: &[u8]) -> Result<FileInfo> {
-    ensure!(
-        buf.starts_with(mcap::MAGIC),
-        "not an MCAP file (bad magic bytes)"
-    );
+    ensure!(buf.starts_with(mcap::MAGIC), "not an MCAP file (bad magic bytes)");
     let summary = match mcap::Summary::read(buf) {
         Ok(Some(s)) => s,
         Ok(None) => {
@@ -304,8 +238,7 @@ fn info_of(buf: &[u8]) -> Result<FileInfo> {
         .iter()
         .find(|m| m.name == METADATA_NAME)
         .context("no 'pve' metadata record: this MCAP file was not written by pve collect")?;
-    let meta = mcap::read::metadata(buf, index)
-        .map_err(|e| anyhow::anyhow!("corrupt metadata record: {e}"))?;
+    let meta = mcap::read::metadata(buf, index).map_err(|e| anyhow::anyhow!("corrupt metadata record: {e}"))?;
     let info = FileInfo::from_map(&meta.metadata)?;
 
     // Every expected channel must carry the expected protobuf schema.
@@ -317,15 +250,9 @@ fn info_of(buf: &[u8]) -> Result<FileInfo> {
         (REWARD_TOPIC, "pve.Reward"),
     ];
     for (topic, schema) in expected {
-        let ch = summary
-            .channels
-            .values()
-            .find(|c| c.topic == topic)
-            .with_context(|| format!("channel {topic} missing"))?;
-        let found = ch
-            .schema
-            .as_ref()
-            .map(|s| (s.name.as_str(), s.encoding.as_str()));
+        let ch =
+            summary.channels.values().find(|c| c.topic == topic).with_context(|| format!("channel {topic} missing"))?;
+        let found = ch.schema.as_ref().map(|s| (s.name.as_str(), s.encoding.as_str()));
         ensure!(
             found == Some((schema, "protobuf")) && ch.message_encoding == "protobuf",
             "channel {topic} has schema {found:?} and encoding '{}', expected protobuf '{schema}'",
@@ -337,12 +264,7 @@ fn info_of(buf: &[u8]) -> Result<FileInfo> {
 
 fn read_bytes(buf: &[u8]) -> Result<(FileInfo, Vec<Episode>)> {
     let info = info_of(buf)?;
-    let (n, first, steps, size) = (
-        info.episodes_in_file as usize,
-        info.first_episode,
-        info.steps,
-        info.size,
-    );
+    let (n, first, steps, size) = (info.episodes_in_file as usize, info.first_episode, info.steps, info.size);
     let task = info.task;
     let (adim, ntar) = (task.action_dim(), task.target_names().len());
     let frame = size * size * 3;
@@ -368,19 +290,10 @@ fn read_bytes(buf: &[u8]) -> Result<(FileInfo, Vec<Episode>)> {
     let mut seen = vec![vec![false; n * steps]; 4];
     let image_topic = camera_topic(&info.camera);
     let mut mark = |kind: usize, episode: u32, step: u32, what: &str| -> Result<(usize, usize)> {
-        let (e, t) = (
-            (episode as usize).wrapping_sub(first as usize),
-            step as usize,
-        );
-        ensure!(
-            e < n && t < steps,
-            "{what} message for episode {episode} step {step} outside this file's range"
-        );
+        let (e, t) = ((episode as usize).wrapping_sub(first as usize), step as usize);
+        ensure!(e < n && t < steps, "{what} message for episode {episode} step {step} outside this file's range");
         let slot = &mut seen[kind][e * steps + t];
-        ensure!(
-            !*slot,
-            "duplicate {what} message for episode {episode} step {step}"
-        );
+        ensure!(!*slot, "duplicate {what} message for episode {episode} step {step}");
         *slot = true;
         Ok((e, t))
     };
@@ -392,10 +305,7 @@ fn read_bytes(buf: &[u8]) -> Result<(FileInfo, Vec<Episode>)> {
             let m = foxglove::RawImage::decode(data).context("undecodable foxglove.RawImage")?;
             let (e, t) = mark(0, m.pve_episode, m.pve_step, "image")?;
             ensure!(
-                m.encoding == "rgb8"
-                    && m.width as usize == size
-                    && m.height as usize == size
-                    && m.data.len() == frame,
+                m.encoding == "rgb8" && m.width as usize == size && m.height as usize == size && m.data.len() == frame,
                 "image of episode {} step {t}: {}x{} '{}' with {} bytes, expected {size}x{size} rgb8",
                 m.pve_episode,
                 m.width,
@@ -435,11 +345,7 @@ fn read_bytes(buf: &[u8]) -> Result<(FileInfo, Vec<Episode>)> {
     }
     for (kind, what) in ["image", "state", "action", "reward"].iter().enumerate() {
         if let Some(i) = seen[kind].iter().position(|s| !s) {
-            bail!(
-                "missing {what} message for episode {} step {}",
-                first as usize + i / steps,
-                i % steps
-            );
+            bail!("missing {what} message for episode {} step {}", first as usize + i / steps, i % steps);
         }
     }
     Ok((info, eps))

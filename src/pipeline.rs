@@ -8,6 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::collect::CollectArgs;
 use crate::task::Task;
+use crate::train::TrainConfig;
 
 /// The stages, in dependency order. Later stages (train, encode, probe, viz, nfq) join this
 /// graph as they are implemented.
@@ -15,32 +16,32 @@ use crate::task::Task;
 pub enum Stage {
     CollectTrain,
     CollectTest,
+    Train,
 }
 
 impl Stage {
-    pub const ALL: [Stage; 2] = [Stage::CollectTrain, Stage::CollectTest];
+    pub const ALL: [Stage; 3] = [Stage::CollectTrain, Stage::CollectTest, Stage::Train];
 
     pub fn name(self) -> &'static str {
         match self {
             Stage::CollectTrain => "collect_train",
             Stage::CollectTest => "collect_test",
+            Stage::Train => "train",
         }
     }
 
     pub fn parse(s: &str) -> Result<Stage> {
-        Stage::ALL
-            .into_iter()
-            .find(|st| st.name() == s)
-            .with_context(|| {
-                let names: Vec<_> = Stage::ALL.iter().map(|s| s.name()).collect();
-                format!("unknown stage '{s}': expected one of {}", names.join(", "))
-            })
+        Stage::ALL.into_iter().find(|st| st.name() == s).with_context(|| {
+            let names: Vec<_> = Stage::ALL.iter().map(|s| s.name()).collect();
+            format!("unknown stage '{s}': expected one of {}", names.join(", "))
+        })
     }
 
     /// The stages whose outputs this stage reads.
     pub fn inputs(self) -> &'static [Stage] {
         match self {
             Stage::CollectTrain | Stage::CollectTest => &[],
+            Stage::Train => &[Stage::CollectTrain],
         }
     }
 
@@ -49,6 +50,7 @@ impl Stage {
         let split = match self {
             Stage::CollectTrain => "train",
             Stage::CollectTest => "test",
+            Stage::Train => return format!("train.{field}"),
         };
         match field {
             "episodes" | "seed" => format!("collect.{split}.{field}"),
@@ -61,6 +63,7 @@ impl Stage {
     pub fn code_hash(self) -> &'static str {
         match self {
             Stage::CollectTrain | Stage::CollectTest => crate::code_hash::COLLECT,
+            Stage::Train => crate::code_hash::TRAIN,
         }
     }
 }
@@ -71,6 +74,8 @@ impl Stage {
 struct PipelineFile {
     experiment: ExperimentSection,
     collect: CollectSection,
+    #[serde(default)]
+    train: TrainConfig,
 }
 
 #[derive(Debug, Deserialize)]
@@ -117,6 +122,7 @@ pub struct Pipeline {
     pub experiment: String,
     pub collect_train: CollectArgs,
     pub collect_test: CollectArgs,
+    pub train: TrainConfig,
 }
 
 /// The resolved configuration of one stage, as recorded in its stamp.
@@ -124,12 +130,12 @@ pub struct Pipeline {
 #[serde(untagged)]
 pub enum StageConfig {
     Collect(CollectArgs),
+    Train(TrainConfig),
 }
 
 impl Pipeline {
     pub fn load(path: &Path) -> Result<Pipeline> {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("cannot read pipeline {}", path.display()))?;
+        let text = std::fs::read_to_string(path).with_context(|| format!("cannot read pipeline {}", path.display()))?;
         Pipeline::parse(&text).with_context(|| format!("in pipeline {}", path.display()))
     }
 
@@ -140,9 +146,7 @@ impl Pipeline {
         let name = file.experiment.name;
         anyhow::ensure!(
             !name.is_empty()
-                && name
-                    .chars()
-                    .all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c))
+                && name.chars().all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c))
                 && !name.starts_with('.'),
             "experiment.name = '{name}': expected letters, digits, '-', '_' or '.' (it names a directory)"
         );
@@ -150,18 +154,14 @@ impl Pipeline {
         let split = |s: &SplitSection, key: &str| -> Result<CollectArgs> {
             let args = CollectArgs {
                 task: c.task,
-                camera: c
-                    .camera
-                    .clone()
-                    .unwrap_or_else(|| c.task.default_camera().into()),
+                camera: c.camera.clone().unwrap_or_else(|| c.task.default_camera().into()),
                 episodes: s.episodes,
                 steps: c.steps,
                 size: c.size,
                 seed: s.seed,
                 episodes_per_file: c.episodes_per_file,
             };
-            args.validate()
-                .with_context(|| format!("invalid [collect] / [{key}] settings"))?;
+            args.validate().with_context(|| format!("invalid [collect] / [{key}] settings"))?;
             Ok(args)
         };
         let collect_train = split(&c.train, "collect.train")?;
@@ -171,17 +171,16 @@ impl Pipeline {
             "collect.train.seed and collect.test.seed are both {}: the test split must be collected with its own seed",
             c.train.seed
         );
-        Ok(Pipeline {
-            experiment: name,
-            collect_train,
-            collect_test,
-        })
+        let train = file.train.resolve(c.task);
+        train.validate(c.task).context("invalid [train] settings")?;
+        Ok(Pipeline { experiment: name, collect_train, collect_test, train })
     }
 
     pub fn config(&self, stage: Stage) -> StageConfig {
         match stage {
             Stage::CollectTrain => StageConfig::Collect(self.collect_train.clone()),
             Stage::CollectTest => StageConfig::Collect(self.collect_test.clone()),
+            Stage::Train => StageConfig::Train(self.train.clone()),
         }
     }
 }

@@ -20,8 +20,14 @@ pub enum Prior {
 }
 
 impl Prior {
-    pub const ALL: [Prior; 6] =
-        [Prior::Variation, Prior::Slowness, Prior::Inertia, Prior::InertiaAbs, Prior::Conservation, Prior::Controllability];
+    pub const ALL: [Prior; 6] = [
+        Prior::Variation,
+        Prior::Slowness,
+        Prior::Inertia,
+        Prior::InertiaAbs,
+        Prior::Conservation,
+        Prior::Controllability,
+    ];
 
     pub fn name(self) -> &'static str {
         match self {

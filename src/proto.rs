@@ -27,17 +27,10 @@ fn add_with_deps(all: &FileDescriptorSet, name: &str, out: &mut FileDescriptorSe
     if out.file.iter().any(|f| f.name() == name) {
         return;
     }
-    let f = all
-        .file
-        .iter()
-        .find(|f| f.name() == name)
-        .unwrap_or_else(|| panic!("{name} not in schemas/"));
+    let f = all.file.iter().find(|f| f.name() == name).unwrap_or_else(|| panic!("{name} not in schemas/"));
     for dep in &f.dependency {
         add_with_deps(all, dep, out);
     }
     // Comments and spans are for humans reading schemas/, not for decoders.
-    out.file.push(prost_types::FileDescriptorProto {
-        source_code_info: None,
-        ..f.clone()
-    });
+    out.file.push(prost_types::FileDescriptorProto { source_code_info: None, ..f.clone() });
 }

@@ -17,6 +17,7 @@ use sha2::{Digest, Sha256};
 
 use crate::collect::{self, CollectOptions, PVE_VERSION};
 use crate::pipeline::{Pipeline, Stage, StageConfig};
+use crate::train;
 
 /// Where outputs go unless `--root` says otherwise.
 pub const ROOT_ENV: &str = "PVE_ROOT";
@@ -95,9 +96,7 @@ impl Runner {
     }
 
     fn stamp_path(&self, stage: Stage) -> PathBuf {
-        self.dir
-            .join(".stamps")
-            .join(format!("{}.json", stage.name()))
+        self.dir.join(".stamps").join(format!("{}.json", stage.name()))
     }
 
     pub fn read_stamp(&self, stage: Stage) -> Result<Option<Stamp>> {
@@ -106,9 +105,7 @@ impl Runner {
             return Ok(None);
         }
         let text = std::fs::read_to_string(&path)?;
-        serde_json::from_str(&text)
-            .map(Some)
-            .with_context(|| format!("stamp {} is unreadable", path.display()))
+        serde_json::from_str(&text).map(Some).with_context(|| format!("stamp {} is unreadable", path.display()))
     }
 
     /// Checks one stage against its stamp, given its inputs' current fingerprints.
@@ -123,17 +120,10 @@ impl Runner {
         };
         let config = serde_json::to_value(self.pipeline.config(stage)).expect("configs serialise");
         if stamp.config != config {
-            return Freshness::Stale(format!(
-                "config changed: {}",
-                changed_keys(stage, &stamp.config, &config)
-            ));
+            return Freshness::Stale(format!("config changed: {}", changed_keys(stage, &stamp.config, &config)));
         }
         for input in stage.inputs() {
-            let now = self
-                .read_stamp(*input)
-                .ok()
-                .flatten()
-                .map(|s| s.fingerprint);
+            let now = self.read_stamp(*input).ok().flatten().map(|s| s.fingerprint);
             if now.as_ref() != stamp.inputs.get(input.name()) {
                 return Freshness::Stale(format!("input {} changed", input.name()));
             }
@@ -158,9 +148,7 @@ impl Runner {
         for stage in Stage::ALL {
             let mut f = self.freshness(stage);
             if f == Freshness::UpToDate {
-                if let Some((up, _)) = out
-                    .iter()
-                    .find(|(s, f)| stage.inputs().contains(s) && *f != Freshness::UpToDate)
+                if let Some((up, _)) = out.iter().find(|(s, f)| stage.inputs().contains(s) && *f != Freshness::UpToDate)
                 {
                     f = Freshness::Stale(format!("input {} will rerun", up.name()));
                 }
@@ -171,8 +159,7 @@ impl Runner {
     }
 
     pub fn run(&self, opts: &RunOptions) -> Result<Vec<StageReport>> {
-        std::fs::create_dir_all(&self.dir)
-            .with_context(|| format!("cannot create {}", self.dir.display()))?;
+        std::fs::create_dir_all(&self.dir).with_context(|| format!("cannot create {}", self.dir.display()))?;
         let _lock = self.lock()?;
         let selected = |s: Stage| match (opts.only, opts.until) {
             (Some(only), _) => s == only,
@@ -182,14 +169,13 @@ impl Runner {
         let mut reports = Vec::new();
         let mut reran: Vec<Stage> = Vec::new();
         for stage in Stage::ALL {
-            let report =
-                |action: &str, reason: String, seconds: f64, summary: String| StageReport {
-                    stage: stage.name().into(),
-                    action: action.into(),
-                    reason,
-                    seconds,
-                    summary,
-                };
+            let report = |action: &str, reason: String, seconds: f64, summary: String| StageReport {
+                stage: stage.name().into(),
+                action: action.into(),
+                reason,
+                seconds,
+                summary,
+            };
             if !selected(stage) {
                 reports.push(report("not selected", String::new(), 0.0, String::new()));
                 continue;
@@ -213,10 +199,7 @@ impl Runner {
             let reason = match (&fresh, forced) {
                 (_, true) => "forced".to_string(),
                 (Freshness::UpToDate, false) => {
-                    let s = self
-                        .read_stamp(stage)?
-                        .map(|s| s.summary)
-                        .unwrap_or_default();
+                    let s = self.read_stamp(stage)?.map(|s| s.summary).unwrap_or_default();
                     let r = report("skipped", "up-to-date".into(), 0.0, s);
                     self.print(opts, &r);
                     reports.push(r);
@@ -232,9 +215,7 @@ impl Runner {
                 continue;
             }
             let t = Instant::now();
-            let summary = self
-                .execute(stage, opts)
-                .with_context(|| format!("stage {} failed", stage.name()))?;
+            let summary = self.execute(stage, opts).with_context(|| format!("stage {} failed", stage.name()))?;
             let r = report("ran", reason, t.elapsed().as_secs_f64(), summary);
             self.print(opts, &r);
             reports.push(r);
@@ -247,20 +228,9 @@ impl Runner {
         if opts.quiet {
             return;
         }
-        let time = if r.action == "ran" {
-            format!("{:.1} s", r.seconds)
-        } else {
-            String::new()
-        };
-        let why = if r.action == "skipped" {
-            String::new()
-        } else {
-            format!("[{}] ", r.reason)
-        };
-        println!(
-            "{:<14} {:<9} {:>8}  {why}{}",
-            r.stage, r.action, time, r.summary
-        );
+        let time = if r.action == "ran" { format!("{:.1} s", r.seconds) } else { String::new() };
+        let why = if r.action == "skipped" { String::new() } else { format!("[{}] ", r.reason) };
+        println!("{:<14} {:<9} {:>8}  {why}{}", r.stage, r.action, time, r.summary);
     }
 
     /// Runs one stage into a temporary directory, moves it into place, then writes the stamp.
@@ -270,35 +240,33 @@ impl Runner {
         if stamp_path.exists() {
             std::fs::remove_file(&stamp_path)?;
         }
-        self.clean_leftovers(stage)?;
-        let tmp = self
-            .dir
-            .join(format!(".tmp-{}-{}", stage.name(), std::process::id()));
+        let tmp = self.dir.join(format!(".tmp-{}-{}", stage.name(), std::process::id()));
+        // An interrupted training resumes from its last checkpoint when the config is the same.
+        let resumed = stage == Stage::Train && self.adopt_checkpoint(&tmp)?;
+        self.clean_leftovers(stage, &tmp)?;
+        let progress = !opts.quiet && std::io::IsTerminal::is_terminal(&std::io::stderr());
         let summary = match self.pipeline.config(stage) {
             StageConfig::Collect(args) => {
-                let progress = !opts.quiet && std::io::IsTerminal::is_terminal(&std::io::stderr());
-                let r = collect::collect(
-                    &args,
-                    &tmp,
-                    &CollectOptions {
-                        progress,
-                        ..Default::default()
-                    },
-                )?;
+                let r = collect::collect(&args, &tmp, &CollectOptions { progress, ..Default::default() })?;
+                format!("{} episodes, {} frames, {:.0} frames/s", r.episodes, r.frames, r.frames_per_second())
+            }
+            StageConfig::Train(cfg) => {
+                let data = self.output_dir(Stage::CollectTrain);
+                let r = train::train(&data, &tmp, &cfg, &train::TrainOptions { resume: resumed, progress })?;
                 format!(
-                    "{} episodes, {} frames, {:.0} frames/s",
-                    r.episodes,
-                    r.frames,
-                    r.frames_per_second()
+                    "{} steps ({} in phase 1), validation loss {:.4}, {:.0} s{}",
+                    r.steps,
+                    r.phase1_steps,
+                    r.final_val.unwrap_or(f64::NAN),
+                    r.seconds,
+                    if resumed { " (resumed)" } else { "" }
                 )
             }
         };
         let (files, fingerprint) = fingerprint(&tmp)?;
         let out = self.output_dir(stage);
         if out.exists() {
-            let old = self
-                .dir
-                .join(format!(".old-{}-{}", stage.name(), std::process::id()));
+            let old = self.dir.join(format!(".old-{}-{}", stage.name(), std::process::id()));
             std::fs::rename(&out, &old)?;
             std::fs::rename(&tmp, &out)?;
             std::fs::remove_dir_all(&old)?;
@@ -308,14 +276,7 @@ impl Runner {
         let inputs = stage
             .inputs()
             .iter()
-            .map(|s| {
-                Ok((
-                    s.name().to_string(),
-                    self.read_stamp(*s)?
-                        .context("input stamp vanished")?
-                        .fingerprint,
-                ))
-            })
+            .map(|s| Ok((s.name().to_string(), self.read_stamp(*s)?.context("input stamp vanished")?.fingerprint)))
             .collect::<Result<_>>()?;
         let stamp = Stamp {
             stage: stage.name().into(),
@@ -336,10 +297,28 @@ impl Runner {
         Ok(summary)
     }
 
+    /// Moves a leftover training directory whose checkpoint matches the current config to
+    /// `tmp`; returns whether there is one to resume from.
+    fn adopt_checkpoint(&self, tmp: &Path) -> Result<bool> {
+        let StageConfig::Train(cfg) = self.pipeline.config(Stage::Train) else { return Ok(false) };
+        for entry in std::fs::read_dir(&self.dir)? {
+            let path = entry?.path();
+            let name = path.file_name().unwrap_or_default().to_string_lossy().into_owned();
+            if name.starts_with(".tmp-train-") && train::checkpoint_matches(&path.join(train::CHECKPOINT), &cfg) {
+                std::fs::rename(&path, tmp)?;
+                return Ok(true);
+            }
+        }
+        Ok(false)
+    }
+
     /// Temporary and half-swapped directories left by an interrupted run of `stage`.
-    fn clean_leftovers(&self, stage: Stage) -> Result<()> {
+    fn clean_leftovers(&self, stage: Stage, keep: &Path) -> Result<()> {
         for entry in std::fs::read_dir(&self.dir)? {
             let entry = entry?;
+            if entry.path() == keep {
+                continue;
+            }
             let name = entry.file_name().to_string_lossy().into_owned();
             for prefix in [".tmp-", ".old-"] {
                 if let Some(rest) = name.strip_prefix(prefix) {
@@ -355,11 +334,7 @@ impl Runner {
     /// One `pve run` per experiment at a time: a second one refuses instead of racing.
     fn lock(&self) -> Result<File> {
         let path = self.dir.join(".lock");
-        let file = File::options()
-            .create(true)
-            .truncate(false)
-            .write(true)
-            .open(&path)?;
+        let file = File::options().create(true).truncate(false).write(true).open(&path)?;
         match file.try_lock() {
             Ok(()) => Ok(file),
             Err(std::fs::TryLockError::WouldBlock) => bail!(
@@ -367,9 +342,7 @@ impl Runner {
                 self.pipeline.experiment,
                 path.display()
             ),
-            Err(std::fs::TryLockError::Error(e)) => {
-                Err(e).with_context(|| format!("cannot lock {}", path.display()))
-            }
+            Err(std::fs::TryLockError::Error(e)) => Err(e).with_context(|| format!("cannot lock {}", path.display())),
         }
     }
 }
@@ -395,14 +368,8 @@ fn changed_keys(stage: Stage, old: &serde_json::Value, new: &serde_json::Value) 
         .into_iter()
         .filter(|k| a.get(*k) != b.get(*k))
         .map(|k| {
-            let show =
-                |v: Option<&serde_json::Value>| v.map_or("(none)".to_string(), |v| v.to_string());
-            format!(
-                "{} {} -> {}",
-                stage.key_path(k),
-                show(a.get(k)),
-                show(b.get(k))
-            )
+            let show = |v: Option<&serde_json::Value>| v.map_or("(none)".to_string(), |v| v.to_string());
+            format!("{} {} -> {}", stage.key_path(k), show(a.get(k)), show(b.get(k)))
         })
         .collect();
     diffs.join(", ")

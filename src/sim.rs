@@ -24,12 +24,7 @@ impl Simulator {
     /// A simulator without a renderer (re-simulation, true-state control).
     pub fn headless(task: Task) -> Result<Self> {
         let model = load_model(task, 0)?;
-        Ok(Simulator {
-            task,
-            data: MjData::new(Box::new(model)),
-            renderer: None,
-            size: 0,
-        })
+        Ok(Simulator { task, data: MjData::new(Box::new(model)), renderer: None, size: 0 })
     }
 
     /// A simulator that renders `size` x `size` RGB frames from `camera`.
@@ -37,10 +32,8 @@ impl Simulator {
         let camera = task.camera(camera)?;
         check_size(size)?;
         let model = load_model(task, size)?;
-        let cam_id = model
-            .camera(camera)
-            .with_context(|| format!("task '{task}': camera '{camera}' missing from its MJCF"))?
-            .id;
+        let cam_id =
+            model.camera(camera).with_context(|| format!("task '{task}': camera '{camera}' missing from its MJCF"))?.id;
         let renderer = MjRenderer::builder()
             .width(size as u32)
             .height(size as u32)
@@ -52,12 +45,7 @@ impl Simulator {
                      libegl1 libegl-mesa0 libgl1-mesa-dri provide one (./setup.sh deps installs them)"
                 )
             })?;
-        Ok(Simulator {
-            task,
-            data: MjData::new(Box::new(model)),
-            renderer: Some(renderer),
-            size,
-        })
+        Ok(Simulator { task, data: MjData::new(Box::new(model)), renderer: Some(renderer), size })
     }
 
     pub fn task(&self) -> Task {
@@ -112,17 +100,10 @@ impl Simulator {
         let Some(renderer) = self.renderer.as_mut() else {
             bail!("this simulator was built without a camera");
         };
-        renderer
-            .sync_data(&mut self.data)
-            .map_err(|e| anyhow::anyhow!("render: {e}"))?;
-        renderer
-            .render()
-            .map_err(|e| anyhow::anyhow!("render: {e}"))?;
+        renderer.sync_data(&mut self.data).map_err(|e| anyhow::anyhow!("render: {e}"))?;
+        renderer.render().map_err(|e| anyhow::anyhow!("render: {e}"))?;
         let rgb = renderer.rgb_flat().context("render: RGB buffer disabled")?;
-        ensure!(
-            rgb.len() == self.size * self.size * 3,
-            "render: unexpected buffer size"
-        );
+        ensure!(rgb.len() == self.size * self.size * 3, "render: unexpected buffer size");
         out.extend_from_slice(rgb);
         Ok(())
     }

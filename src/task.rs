@@ -59,16 +59,9 @@ impl Task {
 
     /// Checks a camera name, with an error that lists the task's cameras.
     pub fn camera(self, name: &str) -> anyhow::Result<&'static str> {
-        self.cameras()
-            .iter()
-            .copied()
-            .find(|c| *c == name)
-            .ok_or_else(|| {
-                anyhow::anyhow!(
-                    "unknown camera '{name}' for task '{self}': expected one of {}",
-                    self.cameras().join(", ")
-                )
-            })
+        self.cameras().iter().copied().find(|c| *c == name).ok_or_else(|| {
+            anyhow::anyhow!("unknown camera '{name}' for task '{self}': expected one of {}", self.cameras().join(", "))
+        })
     }
 
     /// Physics steps per observation (the control step); the physics timestep is in the MJCF.
@@ -96,16 +89,9 @@ impl Task {
         match self {
             Task::Pendulum => &["cos_theta", "sin_theta", "theta_dot"],
             Task::Cartpole => &["x", "cos_theta", "sin_theta", "x_dot", "theta_dot"],
-            Task::BallInCup => &[
-                "cup_x",
-                "cup_z",
-                "ball_x",
-                "ball_z",
-                "cup_x_dot",
-                "cup_z_dot",
-                "ball_x_dot",
-                "ball_z_dot",
-            ],
+            Task::BallInCup => {
+                &["cup_x", "cup_z", "ball_x", "ball_z", "cup_x_dot", "cup_z_dot", "ball_x_dot", "ball_z_dot"]
+            }
         }
     }
 
@@ -147,10 +133,7 @@ impl Task {
         let mut u = |lo: f64, hi: f64| rng.random_range(lo..hi);
         match self {
             Task::Pendulum => (vec![u(-PI, PI)], vec![u(-6.0, 6.0)]),
-            Task::Cartpole => (
-                vec![u(-1.6, 1.6), u(-PI, PI)],
-                vec![u(-1.5, 1.5), u(-6.0, 6.0)],
-            ),
+            Task::Cartpole => (vec![u(-1.6, 1.6), u(-PI, PI)], vec![u(-1.5, 1.5), u(-6.0, 6.0)]),
             Task::BallInCup => {
                 let (cx, cz) = (u(-0.18, 0.18), u(-0.18, 0.18));
                 // One start in five has the ball resting inside the cup; the others hang it on
@@ -183,12 +166,9 @@ impl fmt::Display for Task {
 impl FromStr for Task {
     type Err = anyhow::Error;
     fn from_str(s: &str) -> anyhow::Result<Task> {
-        Task::ALL
-            .into_iter()
-            .find(|t| t.name() == s)
-            .ok_or_else(|| {
-                let names: Vec<_> = Task::ALL.iter().map(|t| t.name()).collect();
-                anyhow::anyhow!("unknown task '{s}': expected one of {}", names.join(", "))
-            })
+        Task::ALL.into_iter().find(|t| t.name() == s).ok_or_else(|| {
+            let names: Vec<_> = Task::ALL.iter().map(|t| t.name()).collect();
+            anyhow::anyhow!("unknown task '{s}': expected one of {}", names.join(", "))
+        })
     }
 }

@@ -3,7 +3,7 @@
 //! bottom: config, data and mini-batches, one training step, the curriculum loop, outputs.
 
 use std::collections::{BTreeMap, HashMap};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail, ensure};
@@ -29,6 +29,8 @@ pub enum Weights {
     Manual(BTreeMap<Prior, f64>),
     /// Balance the priors' gradient norms in the encoder parameters (see [`Trainer::auto_weights`]).
     Auto,
+    /// The paper's Table 2 weights for the task; replaced by them in [`TrainConfig::resolve`].
+    Paper,
 }
 
 impl Weights {
@@ -46,7 +48,7 @@ impl Weights {
 /// by `min_improvement` (relative) over its best for `patience` evaluations, after at least
 /// `min_steps`; a phase never runs more than `max_steps`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct Convergence {
     pub min_steps: usize,
     pub max_steps: usize,
@@ -54,8 +56,15 @@ pub struct Convergence {
     pub min_improvement: f64,
 }
 
+impl Default for Convergence {
+    fn default() -> Self {
+        Convergence { min_steps: 500, max_steps: 10000, patience: 5, min_improvement: 0.01 }
+    }
+}
+
+/// The `[train]` section; every key is optional (defaults: [`TrainConfig::default`]).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct TrainConfig {
     pub seed: u64,
     /// k, the dimension of the position state.
@@ -83,9 +92,10 @@ pub struct TrainConfig {
     pub phase2: Convergence,
 }
 
-impl TrainConfig {
-    /// The paper's hyperparameters; step counts sized for 1000 x 20 episodes.
-    pub fn paper(task: Task) -> TrainConfig {
+/// The paper's hyperparameters (batch 32 x 10, k = 5, alpha 10); step counts sized for
+/// 1000 x 20 episodes.
+impl Default for TrainConfig {
+    fn default() -> Self {
         TrainConfig {
             seed: 0,
             state_dim: 5,
@@ -95,16 +105,31 @@ impl TrainConfig {
             alpha: 10.0,
             ramp_steps: 2000,
             noise_std: 1e-3,
-            weights: Weights::paper(task),
+            weights: Weights::Paper,
             validation_fraction: 0.1,
             validation_batches: 4,
             eval_every: 100,
             log_every: 10,
             checkpoint_every: 500,
             auto_rate: 0.1,
-            phase1: Convergence { min_steps: 1000, max_steps: 10000, patience: 5, min_improvement: 0.01 },
-            phase2: Convergence { min_steps: 500, max_steps: 10000, patience: 5, min_improvement: 0.01 },
+            phase1: Convergence { min_steps: 1000, ..Convergence::default() },
+            phase2: Convergence::default(),
         }
+    }
+}
+
+impl TrainConfig {
+    /// The paper's hyperparameters and Table 2 weights for `task`.
+    pub fn paper(task: Task) -> TrainConfig {
+        TrainConfig::default().resolve(task)
+    }
+
+    /// Fills in what depends on the task (the paper's weights).
+    pub fn resolve(mut self, task: Task) -> TrainConfig {
+        if self.weights == Weights::Paper {
+            self.weights = Weights::paper(task);
+        }
+        self
     }
 
     pub fn validate(&self, task: Task) -> Result<()> {
@@ -115,10 +140,16 @@ impl TrainConfig {
         ensure!(self.alpha >= 0.0 && self.alpha.is_finite(), "train.alpha must be >= 0");
         ensure!(self.noise_std >= 0.0, "train.noise_std must be >= 0");
         ensure!((0.0..1.0).contains(&self.validation_fraction), "train.validation_fraction must be in [0, 1)");
-        ensure!(self.log_every >= 1 && self.eval_every >= 1 && self.checkpoint_every >= 1, "train.*_every must be >= 1");
+        ensure!(
+            self.log_every >= 1 && self.eval_every >= 1 && self.checkpoint_every >= 1,
+            "train.*_every must be >= 1"
+        );
         ensure!(self.eval_every % self.log_every == 0, "train.eval_every must be a multiple of train.log_every");
         for (name, c) in [("phase1", &self.phase1), ("phase2", &self.phase2)] {
-            ensure!(c.min_steps <= c.max_steps && c.max_steps >= 1, "train.{name}: need 1 <= max_steps and min_steps <= max_steps");
+            ensure!(
+                c.min_steps <= c.max_steps && c.max_steps >= 1,
+                "train.{name}: need 1 <= max_steps and min_steps <= max_steps"
+            );
         }
         if let Weights::Manual(w) = &self.weights {
             for (p, v) in w {
@@ -139,9 +170,9 @@ impl TrainConfig {
     pub fn active(&self, task: Task) -> Vec<Prior> {
         let table = match &self.weights {
             Weights::Manual(w) => w.clone(),
-            Weights::Auto => match Weights::paper(task) {
+            Weights::Auto | Weights::Paper => match Weights::paper(task) {
                 Weights::Manual(w) => w,
-                Weights::Auto => unreachable!(),
+                _ => unreachable!("paper weights are a table"),
             },
         };
         Prior::ALL.into_iter().filter(|p| table.get(p).copied().unwrap_or(0.0) > 0.0).collect()
@@ -153,6 +184,7 @@ impl Serialize for Weights {
     fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
         match self {
             Weights::Auto => s.serialize_str("auto"),
+            Weights::Paper => s.serialize_str("paper"),
             Weights::Manual(w) => w.iter().map(|(p, v)| (p.name(), v)).collect::<BTreeMap<_, _>>().serialize(s),
         }
     }
@@ -174,10 +206,14 @@ impl<'de> Deserialize<'de> for Weights {
         impl<'de> serde::de::Visitor<'de> for V {
             type Value = Weights;
             fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
-                f.write_str("\"auto\" or a table of the six prior weights")
+                f.write_str("\"paper\", \"auto\" or a table of the six prior weights")
             }
             fn visit_str<E: serde::de::Error>(self, s: &str) -> std::result::Result<Weights, E> {
-                if s == "auto" { Ok(Weights::Auto) } else { Err(E::invalid_value(serde::de::Unexpected::Str(s), &self)) }
+                match s {
+                    "auto" => Ok(Weights::Auto),
+                    "paper" => Ok(Weights::Paper),
+                    _ => Err(E::invalid_value(serde::de::Unexpected::Str(s), &self)),
+                }
             }
             fn visit_map<A: serde::de::MapAccess<'de>>(self, m: A) -> std::result::Result<Weights, A::Error> {
                 let t = Table::deserialize(serde::de::value::MapAccessDeserializer::new(m))?;
@@ -225,7 +261,11 @@ impl TrainData {
         for i in (1..episodes.len()).rev() {
             episodes.swap(i, rng.random_range(0..=i));
         }
-        let n_val = if episodes.len() >= 2 { ((episodes.len() as f64 * cfg.validation_fraction).round() as usize).min(episodes.len() - 1) } else { 0 };
+        let n_val = if episodes.len() >= 2 {
+            ((episodes.len() as f64 * cfg.validation_fraction).round() as usize).min(episodes.len() - 1)
+        } else {
+            0
+        };
         let validation = episodes.split_off(episodes.len() - n_val);
         Ok(TrainData { task, size, train: episodes, validation })
     }
@@ -384,7 +424,8 @@ pub struct Progress {
     pub step: u64,
     pub phase: u8,
     pub phase_start: u64,
-    pub best_val: f64,
+    /// Best validation loss of the current phase (None before the first counted evaluation).
+    pub best_val: Option<f64>,
     pub evals_since_best: usize,
     pub weights: BTreeMap<Prior, f64>,
     pub wall_s: f64,
@@ -403,6 +444,7 @@ pub struct Trainer {
 
 impl Trainer {
     pub fn new(cfg: TrainConfig, task: Task, image_size: usize, device: Device) -> Result<Trainer> {
+        let cfg = cfg.resolve(task);
         cfg.validate(task)?;
         let shape = EncoderShape { image_size, state_dim: cfg.state_dim };
         let enc = Encoder::new(shape, cfg.seed, DType::F32, &device)?;
@@ -410,13 +452,13 @@ impl Trainer {
         let weights = match &cfg.weights {
             Weights::Manual(w) => w.clone(),
             // Auto: variation is the reference (weight 1); the others are set when first measured.
-            Weights::Auto => [(Prior::Variation, 1.0)].into_iter().collect(),
+            Weights::Auto | Weights::Paper => [(Prior::Variation, 1.0)].into_iter().collect(),
         };
         let progress = Progress {
             step: 0,
             phase: 1,
             phase_start: 0,
-            best_val: f64::INFINITY,
+            best_val: None,
             evals_since_best: 0,
             weights,
             wall_s: 0.0,
@@ -458,7 +500,11 @@ impl Trainer {
         for (p, l) in &ls {
             let v = scalar(l)?;
             if !v.is_finite() {
-                bail!("step {}: loss '{}' is {v} (alpha {alpha}); lower train.learning_rate or check the data", self.progress.step, p.name());
+                bail!(
+                    "step {}: loss '{}' is {v} (alpha {alpha}); lower train.learning_rate or check the data",
+                    self.progress.step,
+                    p.name()
+                );
             }
         }
         let auto = self.cfg.weights == Weights::Auto;
@@ -501,7 +547,7 @@ impl Trainer {
         let episodes = if data.validation.is_empty() { &data.train } else { &data.validation };
         let reference = match &self.cfg.weights {
             Weights::Manual(w) => w.clone(),
-            Weights::Auto => self.cfg.active(self.task).into_iter().map(|p| (p, 1.0)).collect(),
+            Weights::Auto | Weights::Paper => self.cfg.active(self.task).into_iter().map(|p| (p, 1.0)).collect(),
         };
         let mut sum = 0.0;
         for i in 0..self.cfg.validation_batches {
@@ -520,8 +566,10 @@ impl Trainer {
         let ramp = if p.phase == 2 { self.cfg.ramp_steps as u64 } else { 0 };
         let into = p.step + 1 - p.phase_start;
         if into > ramp {
-            if val < p.best_val * (1.0 - c.min_improvement.copysign(p.best_val)) || !p.best_val.is_finite() {
-                p.best_val = val;
+            // Improvement: below the best by at least min_improvement of its magnitude.
+            let improved = p.best_val.is_none_or(|best| val < best - c.min_improvement * best.abs());
+            if improved {
+                p.best_val = Some(val);
                 p.evals_since_best = 0;
             } else {
                 p.evals_since_best += 1;
@@ -532,7 +580,7 @@ impl Trainer {
             if p.phase == 1 {
                 p.phase = 2;
                 p.phase_start = p.step + 1;
-                p.best_val = f64::INFINITY;
+                p.best_val = None;
                 p.evals_since_best = 0;
                 return false;
             }
@@ -549,7 +597,12 @@ impl Trainer {
         mut on_row: impl FnMut(&LogRow),
         mut checkpoint: impl FnMut(&Trainer) -> Result<()>,
     ) -> Result<()> {
-        ensure!(data.size == self.enc.shape.image_size, "dataset images are {} px, the model expects {} px", data.size, self.enc.shape.image_size);
+        ensure!(
+            data.size == self.enc.shape.image_size,
+            "dataset images are {} px, the model expects {} px",
+            data.size,
+            self.enc.shape.image_size
+        );
         let start = Instant::now() - std::time::Duration::from_secs_f64(self.progress.wall_s);
         while !self.progress.done {
             let step = self.progress.step;
@@ -599,7 +652,6 @@ pub struct TrainRecord {
     pub format: String,
     pub task: Task,
     pub image_size: usize,
-    pub data: String,
     pub data_collect: serde_json::Value,
     pub config: TrainConfig,
     pub versions: BTreeMap<String, String>,
@@ -607,12 +659,13 @@ pub struct TrainRecord {
 
 impl Trainer {
     fn record(&self, data_dir: &Path) -> Result<TrainRecord> {
-        let collect = crate::dataset::read_dataset_info(data_dir).map(|i| serde_json::to_value(i.collect)).unwrap_or(Ok(serde_json::Value::Null))?;
+        let collect = crate::dataset::read_dataset_info(data_dir)
+            .map(|i| serde_json::to_value(i.collect))
+            .unwrap_or(Ok(serde_json::Value::Null))?;
         Ok(TrainRecord {
             format: "pve-train/1".into(),
             task: self.task,
             image_size: self.enc.shape.image_size,
-            data: data_dir.display().to_string(),
             data_collect: collect,
             config: self.cfg.clone(),
             versions: crate::versions(),
@@ -653,7 +706,9 @@ impl Trainer {
         let meta = st.metadata().clone().with_context(ctx)?;
         let saved: TrainRecord = serde_json::from_str(meta.get("record").with_context(ctx)?).with_context(ctx)?;
         ensure!(
-            serde_json::to_value(&saved.config)? == serde_json::to_value(&record.config)? && saved.image_size == record.image_size && saved.task == record.task,
+            serde_json::to_value(&saved.config)? == serde_json::to_value(&record.config)?
+                && saved.image_size == record.image_size
+                && saved.task == record.task,
             "checkpoint {} was written with another configuration: remove it or train without --resume",
             path.display()
         );
@@ -668,6 +723,17 @@ impl Trainer {
         self.progress = serde_json::from_str(meta.get("progress").with_context(ctx)?).with_context(ctx)?;
         Ok(())
     }
+}
+
+/// Whether `path` is a readable checkpoint written with `cfg` (used to resume pipelines).
+pub fn checkpoint_matches(path: &Path, cfg: &TrainConfig) -> bool {
+    let read = || -> Option<bool> {
+        let bytes = std::fs::read(path).ok()?;
+        let (_, st) = safetensors::SafeTensors::read_metadata(&bytes).ok()?;
+        let saved: TrainRecord = serde_json::from_str(st.metadata().as_ref()?.get("record")?).ok()?;
+        Some(serde_json::to_value(&saved.config).ok()? == serde_json::to_value(cfg.clone().resolve(saved.task)).ok()?)
+    };
+    read().unwrap_or(false)
 }
 
 pub struct TrainOptions {
@@ -686,6 +752,7 @@ pub struct TrainReport {
 pub fn train(data_dir: &Path, out: &Path, cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainReport> {
     let info = crate::dataset::read_dataset_info(data_dir).or_else(|_| Dataset::open(data_dir).map(|d| d.info))?;
     let task = info.collect.task;
+    let cfg = &cfg.clone().resolve(task);
     cfg.validate(task)?;
     prepare_out(out, opts.resume)?;
     let data = TrainData::load(data_dir, cfg)?;
@@ -730,7 +797,11 @@ fn prepare_out(out: &Path, resume: bool) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("cannot create output directory {}", out.display()))?;
     if !resume {
         let n = std::fs::read_dir(out)?.count();
-        ensure!(n == 0, "output directory {} is not empty: remove it, choose another --out, or pass --resume", out.display());
+        ensure!(
+            n == 0,
+            "output directory {} is not empty: remove it, choose another --out, or pass --resume",
+            out.display()
+        );
     }
     Ok(())
 }
@@ -750,7 +821,8 @@ fn progress_bar(show: bool, cfg: &TrainConfig) -> indicatif::ProgressBar {
     }
     let bar = indicatif::ProgressBar::new((cfg.phase1.max_steps + cfg.phase2.max_steps) as u64);
     bar.set_style(
-        indicatif::ProgressStyle::with_template("{spinner} train step {pos} (max {len}) {msg} [{elapsed}]").expect("valid template"),
+        indicatif::ProgressStyle::with_template("{spinner} train step {pos} (max {len}) {msg} [{elapsed}]")
+            .expect("valid template"),
     );
     bar
 }
@@ -760,7 +832,8 @@ fn progress_bar(show: bool, cfg: &TrainConfig) -> indicatif::ProgressBar {
 pub fn write_log(path: &Path, rows: &[LogRow]) -> Result<()> {
     use arrow_array::{ArrayRef, Float64Array, RecordBatch, UInt8Array, UInt64Array};
     use std::sync::Arc;
-    let f64s = |f: &dyn Fn(&LogRow) -> Option<f64>| -> ArrayRef { Arc::new(rows.iter().map(f).collect::<Float64Array>()) };
+    let f64s =
+        |f: &dyn Fn(&LogRow) -> Option<f64>| -> ArrayRef { Arc::new(rows.iter().map(f).collect::<Float64Array>()) };
     let mut cols: Vec<(String, ArrayRef)> = vec![
         ("step".into(), Arc::new(UInt64Array::from_iter_values(rows.iter().map(|r| r.step)))),
         ("phase".into(), Arc::new(UInt8Array::from_iter_values(rows.iter().map(|r| r.phase)))),
@@ -810,9 +883,4 @@ fn arrow_cast(a: &arrow_array::ArrayRef) -> Result<arrow_array::Float64Array> {
         arrow_schema::DataType::UInt8 => a.as_primitive::<UInt8Type>().iter().map(|v| v.map(|x| x as f64)).collect(),
         t => bail!("unexpected column type {t}"),
     })
-}
-
-/// For `pve train` without a pipeline: where the model goes by default.
-pub fn default_out(data_dir: &Path) -> PathBuf {
-    data_dir.with_file_name("train")
 }

@@ -13,30 +13,15 @@ use pve::task::Task;
 use sha2::{Digest, Sha256};
 
 fn small(task: Task, camera: &str) -> CollectArgs {
-    CollectArgs {
-        task,
-        camera: camera.into(),
-        episodes: 6,
-        steps: 5,
-        size: 24,
-        seed: 7,
-        episodes_per_file: 2,
-    }
+    CollectArgs { task, camera: camera.into(), episodes: 6, steps: 5, size: 24, seed: 7, episodes_per_file: 2 }
 }
 
 fn opts(workers: usize, shard: Option<Shard>) -> CollectOptions {
-    CollectOptions {
-        workers,
-        shard,
-        progress: false,
-    }
+    CollectOptions { workers, shard, progress: false }
 }
 
 fn all_views() -> Vec<(Task, &'static str)> {
-    Task::ALL
-        .iter()
-        .flat_map(|&t| t.cameras().iter().map(move |&c| (t, c)))
-        .collect()
+    Task::ALL.iter().flat_map(|&t| t.cameras().iter().map(move |&c| (t, c))).collect()
 }
 
 /// Mean and standard deviation of the bytes.
@@ -58,10 +43,7 @@ fn digest_dir(dir: &Path, prefix: &str) -> Vec<(String, String)> {
         .filter(|p| p.file_name().unwrap().to_string_lossy().starts_with(prefix))
         .map(|p| {
             let bytes = std::fs::read(&p).unwrap();
-            (
-                p.file_name().unwrap().to_string_lossy().into_owned(),
-                format!("{:x}", Sha256::digest(&bytes)),
-            )
+            (p.file_name().unwrap().to_string_lossy().into_owned(), format!("{:x}", Sha256::digest(&bytes)))
         })
         .collect();
     out.sort();
@@ -75,28 +57,14 @@ fn every_view_renders_a_visible_moving_scene() {
         let ep = episode::record(&mut sim, 3, 0, 6, 32).unwrap();
         for t in 0..ep.steps {
             let (mean, std) = stats(ep.image(t));
-            assert!(
-                mean > 30.0,
-                "{task}/{camera}: frame {t} is nearly black (mean {mean:.1})"
-            );
-            assert!(
-                std > 5.0,
-                "{task}/{camera}: frame {t} is nearly constant (std {std:.1})"
-            );
+            assert!(mean > 30.0, "{task}/{camera}: frame {t} is nearly black (mean {mean:.1})");
+            assert!(std > 5.0, "{task}/{camera}: frame {t} is nearly constant (std {std:.1})");
         }
         for t in 1..ep.steps {
-            let moved = ep
-                .qpos(t)
-                .iter()
-                .zip(ep.qpos(t - 1))
-                .map(|(a, b)| (a - b).abs())
-                .fold(0.0, f64::max);
+            let moved = ep.qpos(t).iter().zip(ep.qpos(t - 1)).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
             if moved > 0.02 {
                 let d = differing_pixels(ep.image(t), ep.image(t - 1));
-                assert!(
-                    d >= 3,
-                    "{task}/{camera}: state moved by {moved:.3} but only {d} pixels changed at step {t}"
-                );
+                assert!(d >= 3, "{task}/{camera}: state moved by {moved:.3} but only {d} pixels changed at step {t}");
             }
         }
     }
@@ -108,15 +76,9 @@ fn cartpole_cameras_see_differently() {
     let mut fixed = Simulator::with_camera(Task::Cartpole, "static", 32).unwrap();
     let a = episode::record(&mut moving, 1, 0, 3, 32).unwrap();
     let b = episode::record(&mut fixed, 1, 0, 3, 32).unwrap();
-    assert_eq!(
-        a.qpos, b.qpos,
-        "same seed must give the same physics whatever the camera"
-    );
+    assert_eq!(a.qpos, b.qpos, "same seed must give the same physics whatever the camera");
     let d = differing_pixels(a.image(0), b.image(0));
-    assert!(
-        d > 32 * 32 / 4,
-        "moving and static views differ in only {d} pixels"
-    );
+    assert!(d > 32 * 32 / 4, "moving and static views differ in only {d} pixels");
 }
 
 #[test]
@@ -132,10 +94,7 @@ fn same_arguments_give_identical_bytes_and_seeds_matter() {
 
     let c = tmp.path().join("c");
     collect::collect(&CollectArgs { seed: 8, ..args }, &c, &opts(2, None)).unwrap();
-    for ((name, ha), (_, hc)) in digest_dir(&a, "episodes-")
-        .iter()
-        .zip(&digest_dir(&c, "episodes-"))
-    {
+    for ((name, ha), (_, hc)) in digest_dir(&a, "episodes-").iter().zip(&digest_dir(&c, "episodes-")) {
         assert_ne!(ha, hc, "{name}: seeds 7 and 8 gave the same file");
     }
 }
@@ -143,10 +102,7 @@ fn same_arguments_give_identical_bytes_and_seeds_matter() {
 #[test]
 fn shards_form_the_same_dataset() {
     let tmp = tempfile::tempdir().unwrap();
-    let args = CollectArgs {
-        episodes: 7,
-        ..small(Task::Cartpole, "static")
-    }; // 4 files
+    let args = CollectArgs { episodes: 7, ..small(Task::Cartpole, "static") }; // 4 files
     let whole = tmp.path().join("whole");
     collect::collect(&args, &whole, &opts(2, None)).unwrap();
 
@@ -158,30 +114,15 @@ fn shards_form_the_same_dataset() {
     collect::collect(&args, &sharded, &opts(2, Some("0/3".parse().unwrap()))).unwrap();
     let again = collect::collect(&args, &sharded, &opts(1, Some("0/3".parse().unwrap())));
     assert!(again.unwrap_err().to_string().contains("already collected"));
-    let other = collect::collect(
-        &CollectArgs {
-            seed: 99,
-            ..args.clone()
-        },
-        &sharded,
-        &opts(1, Some("2/3".parse().unwrap())),
-    );
+    let other =
+        collect::collect(&CollectArgs { seed: 99, ..args.clone() }, &sharded, &opts(1, Some("2/3".parse().unwrap())));
     assert!(other.unwrap_err().to_string().contains("another dataset"));
     let r = collect::collect(&args, &sharded, &opts(1, Some("2/3".parse().unwrap()))).unwrap();
     assert!(r.complete, "the last shard writes the manifest");
 
-    assert_eq!(
-        digest_dir(&whole, "episodes-"),
-        digest_dir(&sharded, "episodes-")
-    );
-    assert_eq!(
-        digest_dir(&whole, "dataset.json"),
-        digest_dir(&sharded, "dataset.json")
-    );
-    let (w, s) = (
-        Dataset::open(&whole).unwrap(),
-        Dataset::open(&sharded).unwrap(),
-    );
+    assert_eq!(digest_dir(&whole, "episodes-"), digest_dir(&sharded, "episodes-"));
+    assert_eq!(digest_dir(&whole, "dataset.json"), digest_dir(&sharded, "dataset.json"));
+    let (w, s) = (Dataset::open(&whole).unwrap(), Dataset::open(&sharded).unwrap());
     assert_eq!(w.manifest, s.manifest);
     assert_eq!(w.manifest.len(), 7);
 }
@@ -198,11 +139,7 @@ fn reader_returns_what_was_recorded_and_physics_replays() {
         let mut sim = Simulator::with_camera(task, camera, 24).unwrap();
         for ep in &read {
             let direct = episode::record(&mut sim, args.seed, ep.id, 5, 24).unwrap();
-            assert_eq!(
-                &direct, ep,
-                "{task}/{camera}: episode {} differs after the round trip",
-                ep.id
-            );
+            assert_eq!(&direct, ep, "{task}/{camera}: episode {} differs after the round trip", ep.id);
 
             let replay = episode::resimulate(task, ep).unwrap();
             for (name, a, b) in [
@@ -210,11 +147,7 @@ fn reader_returns_what_was_recorded_and_physics_replays() {
                 ("qvel", &replay.qvel, &ep.qvel),
                 ("targets", &replay.targets, &ep.targets),
             ] {
-                let err = a
-                    .iter()
-                    .zip(b.iter())
-                    .map(|(x, y)| (x - y).abs())
-                    .fold(0.0, f64::max);
+                let err = a.iter().zip(b.iter()).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
                 assert!(err < 1e-9, "{task}: re-simulated {name} differs by {err}");
             }
             assert_eq!(replay.rewards, ep.rewards);
@@ -222,10 +155,7 @@ fn reader_returns_what_was_recorded_and_physics_replays() {
             assert!(ep.qvel(0).iter().any(|v| v.abs() > 1e-6));
         }
         let starts: Vec<f64> = read.iter().map(|e| e.qpos(0)[0]).collect();
-        assert!(
-            starts.windows(2).all(|w| w[0] != w[1]),
-            "{task}: episodes share a start"
-        );
+        assert!(starts.windows(2).all(|w| w[0] != w[1]), "{task}: episodes share a start");
     }
 }
 
@@ -234,21 +164,12 @@ fn rewards_and_targets_follow_the_task_definitions() {
     use std::f64::consts::PI;
     assert_eq!(Task::Pendulum.reward(&[0.0], &[0.0]), 1.0);
     assert!(Task::Pendulum.reward(&[PI], &[0.0]) < 1e-12);
-    assert_eq!(
-        Task::Pendulum.targets(&[PI / 2.0], &[3.0]),
-        vec![(PI / 2.0).cos(), 1.0, 3.0]
-    );
+    assert_eq!(Task::Pendulum.targets(&[PI / 2.0], &[3.0]), vec![(PI / 2.0).cos(), 1.0, 3.0]);
     assert_eq!(Task::Cartpole.reward(&[0.0, 0.0], &[0.0, 0.0]), 1.0);
     assert!(Task::Cartpole.reward(&[1.5, 0.0], &[0.0, 0.0]) < 0.6);
     // ball_in_cup: qpos = cup x, cup z, ball x, ball z.
-    assert_eq!(
-        Task::BallInCup.reward(&[0.1, 0.1, 0.12, 0.12], &[0.0; 4]),
-        1.0
-    );
-    assert_eq!(
-        Task::BallInCup.reward(&[0.1, 0.1, 0.1, -0.2], &[0.0; 4]),
-        0.0
-    );
+    assert_eq!(Task::BallInCup.reward(&[0.1, 0.1, 0.12, 0.12], &[0.0; 4]), 1.0);
+    assert_eq!(Task::BallInCup.reward(&[0.1, 0.1, 0.1, -0.2], &[0.0; 4]), 0.0);
 }
 
 fn python() -> PathBuf {
@@ -256,10 +177,7 @@ fn python() -> PathBuf {
         return p.into();
     }
     let venv = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
-    assert!(
-        venv.exists(),
-        "no Python with the MCAP readers: run ./setup.sh test (or set PVE_PYTHON)"
-    );
+    assert!(venv.exists(), "no Python with the MCAP readers: run ./setup.sh test (or set PVE_PYTHON)");
     venv
 }
 
@@ -273,67 +191,36 @@ fn python_mcap_readers_decode_images_and_states() {
         .arg(tmp.path())
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "python reader failed:\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert!(out.status.success(), "python reader failed:\n{}", String::from_utf8_lossy(&out.stderr));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
 
     let ep = &Dataset::open(tmp.path()).unwrap().read_all().unwrap()[0];
     assert_eq!(v["manifest_rows"], 6);
     assert_eq!(v["image"]["schema"], "foxglove.RawImage");
     assert_eq!(v["image"]["encoding"], "rgb8");
-    assert_eq!(
-        (v["image"]["width"].as_u64(), v["image"]["height"].as_u64()),
-        (Some(24), Some(24))
-    );
-    assert_eq!(
-        (v["image"]["episode"].as_u64(), v["image"]["step"].as_u64()),
-        (Some(0), Some(0))
-    );
-    assert_eq!(
-        v["image"]["sha256"].as_str().unwrap(),
-        format!("{:x}", Sha256::digest(ep.image(0)))
-    );
+    assert_eq!((v["image"]["width"].as_u64(), v["image"]["height"].as_u64()), (Some(24), Some(24)));
+    assert_eq!((v["image"]["episode"].as_u64(), v["image"]["step"].as_u64()), (Some(0), Some(0)));
+    assert_eq!(v["image"]["sha256"].as_str().unwrap(), format!("{:x}", Sha256::digest(ep.image(0))));
     let qpos: Vec<f64> = serde_json::from_value(v["state"]["qpos"].clone()).unwrap();
     let targets: Vec<f64> = serde_json::from_value(v["state"]["targets"].clone()).unwrap();
     assert_eq!(qpos, ep.qpos(0));
     assert_eq!(targets, ep.target(0));
-    assert_eq!(
-        v["state"]["targets_names"],
-        Task::BallInCup.target_names().join(",")
-    );
-    assert_eq!(
-        v["counts"]["/camera/front"], 10,
-        "2 episodes x 5 steps in the first file"
-    );
+    assert_eq!(v["state"]["targets_names"], Task::BallInCup.target_names().join(","));
+    assert_eq!(v["counts"]["/camera/front"], 10, "2 episodes x 5 steps in the first file");
     assert_eq!(v["metadata"]["pve"]["task"], "ball_in_cup");
-    assert_eq!(
-        v["metadata"]["pve"]["mujoco_version"],
-        pve::sim::mujoco_version()
-    );
+    assert_eq!(v["metadata"]["pve"]["mujoco_version"], pve::sim::mujoco_version());
 }
 
 /// Runs the binary; returns (success, stderr).
 fn pve(args: &[&str]) -> (bool, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_pve"))
-        .args(args)
-        .output()
-        .unwrap();
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
+    let out = Command::new(env!("CARGO_BIN_EXE_pve")).args(args).output().unwrap();
+    (out.status.success(), String::from_utf8_lossy(&out.stderr).into_owned())
 }
 
 fn assert_fails(args: &[&str], needle: &str) {
     let (ok, err) = pve(args);
     assert!(!ok, "pve {args:?} should fail");
-    assert!(
-        err.contains(needle),
-        "pve {args:?}: error does not mention '{needle}':\n{err}"
-    );
+    assert!(err.contains(needle), "pve {args:?}: error does not mention '{needle}':\n{err}");
 }
 
 #[test]
@@ -343,10 +230,7 @@ fn bad_collect_arguments_are_clear_errors() {
     let o = out.to_str().unwrap();
     // A small valid collect, with `extra` replacing or adding flags.
     let base = |extra: &[&str]| -> Vec<String> {
-        let mut v: Vec<String> = ["collect", "--out", o, "--steps", "3"]
-            .iter()
-            .map(|s| s.to_string())
-            .collect();
+        let mut v: Vec<String> = ["collect", "--out", o, "--steps", "3"].iter().map(|s| s.to_string()).collect();
         for (flag, value) in [("--episodes", "1"), ("--size", "16")] {
             if !extra.contains(&flag) {
                 v.extend([flag.to_string(), value.to_string()]);
@@ -360,30 +244,17 @@ fn bad_collect_arguments_are_clear_errors() {
         assert_fails(&v.iter().map(String::as_str).collect::<Vec<_>>(), needle);
     };
     run(&["--task", "acrobot"], "unknown task 'acrobot'");
-    run(
-        &["--task", "cartpole", "--camera", "top"],
-        "unknown camera 'top'",
-    );
-    run(
-        &["--task", "pendulum", "--size", "0"],
-        "image size 0 px is out of range",
-    );
+    run(&["--task", "cartpole", "--camera", "top"], "unknown camera 'top'");
+    run(&["--task", "pendulum", "--size", "0"], "image size 0 px is out of range");
     run(&["--task", "pendulum", "--size", "100000"], "out of range");
     run(&["--task", "pendulum", "--episodes", "0"], "episodes = 0");
     run(&["--task", "pendulum", "--shard", "3/3"], "shard '3/3'");
-    assert!(
-        !out.exists(),
-        "a rejected collect must not create its output directory"
-    );
+    assert!(!out.exists(), "a rejected collect must not create its output directory");
 
     std::fs::create_dir_all(&out).unwrap();
     std::fs::write(out.join("notes.txt"), "mine").unwrap();
     run(&["--task", "pendulum"], "is not empty");
-    assert_eq!(
-        std::fs::read_to_string(out.join("notes.txt")).unwrap(),
-        "mine",
-        "nothing lost"
-    );
+    assert_eq!(std::fs::read_to_string(out.join("notes.txt")).unwrap(), "mine", "nothing lost");
 
     let blocked = tmp.path().join("file");
     std::fs::write(&blocked, "x").unwrap();
@@ -425,10 +296,7 @@ fn corrupt_truncated_and_foreign_files_are_rejected() {
     let corrupt = tmp.path().join("corrupt.mcap");
     std::fs::write(&corrupt, &bytes).unwrap();
     let (ok, err) = pve(&["inspect", corrupt.to_str().unwrap()]);
-    assert!(
-        !ok && err.contains("corrupt.mcap: not a valid pve episode file"),
-        "{err}"
-    );
+    assert!(!ok && err.contains("corrupt.mcap: not a valid pve episode file"), "{err}");
 
     let text = tmp.path().join("notes.mcap");
     std::fs::write(&text, "hello").unwrap();
@@ -437,18 +305,12 @@ fn corrupt_truncated_and_foreign_files_are_rejected() {
     // An MCAP file from another tool: no pve metadata.
     let foreign = tmp.path().join("foreign.mcap");
     write_foreign(&foreign, None);
-    assert_fails(
-        &["inspect", foreign.to_str().unwrap()],
-        "not written by pve collect",
-    );
+    assert_fails(&["inspect", foreign.to_str().unwrap()], "not written by pve collect");
     // pve metadata, but /state carries another schema.
     let (info_map, _) = pve_metadata(&dir.join("episodes-00000.mcap"));
     let other = tmp.path().join("other_schema.mcap");
     write_foreign(&other, Some(info_map));
-    assert_fails(
-        &["inspect", other.to_str().unwrap()],
-        "channel /camera/front has schema",
-    );
+    assert_fails(&["inspect", other.to_str().unwrap()], "channel /camera/front has schema");
 
     // A dataset whose episode file was swapped for a truncated one.
     std::fs::write(dir.join("episodes-00001.mcap"), &good[..good.len() - 100]).unwrap();
@@ -462,36 +324,18 @@ fn corrupt_truncated_and_foreign_files_are_rejected() {
 fn pve_metadata(path: &Path) -> (std::collections::BTreeMap<String, String>, ()) {
     let buf = std::fs::read(path).unwrap();
     let summary = mcap::Summary::read(&buf).unwrap().unwrap();
-    let idx = summary
-        .metadata_indexes
-        .iter()
-        .find(|m| m.name == "pve")
-        .unwrap();
+    let idx = summary.metadata_indexes.iter().find(|m| m.name == "pve").unwrap();
     (mcap::read::metadata(&buf, idx).unwrap().metadata, ())
 }
 
 fn write_foreign(path: &Path, pve_meta: Option<std::collections::BTreeMap<String, String>>) {
-    let mut w = mcap::Writer::new(std::io::BufWriter::new(
-        std::fs::File::create(path).unwrap(),
-    ))
-    .unwrap();
+    let mut w = mcap::Writer::new(std::io::BufWriter::new(std::fs::File::create(path).unwrap())).unwrap();
     let schema = w.add_schema("other.Thing", "jsonschema", b"{}").unwrap();
-    let ch = w
-        .add_channel(schema, "/camera/front", "json", &Default::default())
-        .unwrap();
-    let header = mcap::records::MessageHeader {
-        channel_id: ch,
-        sequence: 0,
-        log_time: 0,
-        publish_time: 0,
-    };
+    let ch = w.add_channel(schema, "/camera/front", "json", &Default::default()).unwrap();
+    let header = mcap::records::MessageHeader { channel_id: ch, sequence: 0, log_time: 0, publish_time: 0 };
     w.write_to_known_channel(&header, b"{}").unwrap();
     if let Some(m) = pve_meta {
-        w.write_metadata(&mcap::records::Metadata {
-            name: "pve".into(),
-            metadata: m,
-        })
-        .unwrap();
+        w.write_metadata(&mcap::records::Metadata { name: "pve".into(), metadata: m }).unwrap();
     }
     w.finish().unwrap();
 }
@@ -501,10 +345,7 @@ fn every_subcommand_has_help() {
     for sub in [&["collect"][..], &["inspect"], &["bench", "collect"]] {
         let mut args: Vec<&str> = sub.to_vec();
         args.push("--help");
-        let out = Command::new(env!("CARGO_BIN_EXE_pve"))
-            .args(&args)
-            .output()
-            .unwrap();
+        let out = Command::new(env!("CARGO_BIN_EXE_pve")).args(&args).output().unwrap();
         assert!(out.status.success(), "pve {args:?}");
         assert!(String::from_utf8_lossy(&out.stdout).contains("Usage: pve"));
     }

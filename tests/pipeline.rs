@@ -6,8 +6,7 @@ use std::process::{Command, Stdio};
 const BIN: &str = env!("CARGO_BIN_EXE_pve");
 
 fn smoke_text() -> String {
-    std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/smoke.toml"))
-        .unwrap()
+    std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/smoke.toml")).unwrap()
 }
 
 struct Exp {
@@ -22,11 +21,7 @@ impl Exp {
         let root = tmp.path().join("root");
         let file = tmp.path().join("exp.toml");
         std::fs::write(&file, text).unwrap();
-        Exp {
-            _tmp: tmp,
-            root,
-            file,
-        }
+        Exp { _tmp: tmp, root, file }
     }
     fn edit(&self, from: &str, to: &str) {
         let text = std::fs::read_to_string(&self.file).unwrap();
@@ -35,54 +30,29 @@ impl Exp {
     }
     fn cmd(&self, sub: &str, extra: &[&str]) -> Command {
         let mut c = Command::new(BIN);
-        c.arg(sub)
-            .arg(&self.file)
-            .arg("--root")
-            .arg(&self.root)
-            .args(extra);
+        c.arg(sub).arg(&self.file).arg("--root").arg(&self.root).args(extra);
         c
     }
     /// `pve run --json`: stage name -> action.
     fn run(&self, extra: &[&str]) -> Vec<(String, String)> {
-        let out = self
-            .cmd("run", &[&["--json"], extra].concat())
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "pve run failed:\n{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+        let out = self.cmd("run", &[&["--json"], extra].concat()).output().unwrap();
+        assert!(out.status.success(), "pve run failed:\n{}", String::from_utf8_lossy(&out.stderr));
         let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
         v["stages"]
             .as_array()
             .unwrap()
             .iter()
-            .map(|s| {
-                (
-                    s["stage"].as_str().unwrap().to_string(),
-                    s["action"].as_str().unwrap().to_string(),
-                )
-            })
+            .map(|s| (s["stage"].as_str().unwrap().to_string(), s["action"].as_str().unwrap().to_string()))
             .collect()
     }
     fn status(&self) -> Vec<(String, String)> {
         let out = self.cmd("status", &["--json"]).output().unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
         let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
         v.as_array()
             .unwrap()
             .iter()
-            .map(|s| {
-                (
-                    s["stage"].as_str().unwrap().to_string(),
-                    s["status"].as_str().unwrap().to_string(),
-                )
-            })
+            .map(|s| (s["stage"].as_str().unwrap().to_string(), s["status"].as_str().unwrap().to_string()))
             .collect()
     }
     fn dir(&self) -> PathBuf {
@@ -97,10 +67,10 @@ fn actions(v: &[(String, String)]) -> Vec<&str> {
 #[test]
 fn unchanged_pipeline_reruns_nothing_and_a_changed_key_reruns_its_stage() {
     let e = Exp::new(&smoke_text());
-    assert_eq!(actions(&e.status()), ["missing", "missing"]);
-    assert_eq!(actions(&e.run(&[])), ["ran", "ran"]);
-    assert_eq!(actions(&e.run(&[])), ["skipped", "skipped"]);
-    assert_eq!(actions(&e.status()), ["up-to-date", "up-to-date"]);
+    assert_eq!(actions(&e.status()), ["missing", "missing", "missing"]);
+    assert_eq!(actions(&e.run(&[])), ["ran", "ran", "ran"]);
+    assert_eq!(actions(&e.run(&[])), ["skipped", "skipped", "skipped"]);
+    assert_eq!(actions(&e.status()), ["up-to-date", "up-to-date", "up-to-date"]);
     let train_manifest = std::fs::read(e.dir().join("collect_train/manifest.parquet")).unwrap();
 
     // A test-split key: only collect_test reruns, the training episodes are reused.
@@ -108,33 +78,31 @@ fn unchanged_pipeline_reruns_nothing_and_a_changed_key_reruns_its_stage() {
     let st = e.status();
     assert_eq!(st[0].1, "up-to-date");
     assert!(st[1].1.contains("collect.test.episodes 4 -> 5"), "{st:?}");
-    assert_eq!(actions(&e.run(&["--dry-run"])), ["skipped", "would run"]);
-    assert_eq!(actions(&e.run(&[])), ["skipped", "ran"]);
-    assert_eq!(
-        std::fs::read(e.dir().join("collect_train/manifest.parquet")).unwrap(),
-        train_manifest
-    );
+    assert_eq!(actions(&e.run(&["--dry-run"])), ["skipped", "would run", "skipped"]);
+    assert_eq!(actions(&e.run(&[])), ["skipped", "ran", "skipped"]);
+    assert_eq!(std::fs::read(e.dir().join("collect_train/manifest.parquet")).unwrap(), train_manifest);
     let ds = pve::dataset::Dataset::open(&e.dir().join("collect_test")).unwrap();
     assert_eq!(ds.manifest.len(), 5);
 
-    // A shared key changes both splits.
+    // A training key: only train reruns; the collected episodes are reused.
+    e.edit("ramp_steps = 5", "ramp_steps = 6");
+    assert!(e.status()[2].1.contains("train.ramp_steps 5 -> 6"), "{:?}", e.status());
+    assert_eq!(actions(&e.run(&[])), ["skipped", "skipped", "ran"]);
+
+    // A shared collect key changes both splits and what is trained on them.
     e.edit("size = 16", "size = 20");
-    assert_eq!(actions(&e.run(&[])), ["ran", "ran"]);
+    assert_eq!(e.status()[2].1, "stale (input collect_train will rerun)");
+    assert_eq!(actions(&e.run(&["--dry-run"])), ["would run", "would run", "would run"]);
+    assert_eq!(actions(&e.run(&[])), ["ran", "ran", "ran"]);
 
     // --force, --until and --only select stages.
-    assert_eq!(
-        actions(&e.run(&["--force", "collect_test"])),
-        ["skipped", "ran"]
-    );
-    e.edit("steps = 10", "steps = 9");
-    assert_eq!(
-        actions(&e.run(&["--until", "collect_train"])),
-        ["ran", "not selected"]
-    );
-    assert_eq!(
-        actions(&e.run(&["--only", "collect_test"])),
-        ["not selected", "ran"]
-    );
+    assert_eq!(actions(&e.run(&["--force", "collect_test"])), ["skipped", "ran", "skipped"]);
+    e.edit("episodes_per_file = 100", "episodes_per_file = 3");
+    assert_eq!(actions(&e.run(&["--until", "collect_train"])), ["ran", "not selected", "not selected"]);
+    assert_eq!(actions(&e.run(&["--only", "collect_test"])), ["not selected", "ran", "not selected"]);
+    assert_eq!(actions(&e.run(&["--only", "train"])), ["not selected", "not selected", "ran"]);
+    // A forced rerun that reproduces the same bytes does not make dependants stale.
+    assert_eq!(actions(&e.run(&["--force", "collect_train"])), ["ran", "skipped", "skipped"]);
 }
 
 #[test]
@@ -144,28 +112,23 @@ fn corrupt_stamp_deleted_or_altered_output_make_a_stage_stale() {
     let stamp = e.dir().join(".stamps/collect_train.json");
     std::fs::write(&stamp, "{ not json").unwrap();
     assert!(e.status()[0].1.contains("stamp is corrupt"));
-    assert_eq!(actions(&e.run(&[])), ["ran", "skipped"]);
+    // Collect reruns and writes the same bytes, so train stays up to date.
+    assert_eq!(actions(&e.run(&[])), ["ran", "skipped", "skipped"]);
 
     std::fs::remove_file(e.dir().join("collect_test/episodes-00000.mcap")).unwrap();
-    assert!(
-        e.status()[1]
-            .1
-            .contains("output episodes-00000.mcap is missing"),
-        "{:?}",
-        e.status()
-    );
-    assert_eq!(actions(&e.run(&[])), ["skipped", "ran"]);
+    assert!(e.status()[1].1.contains("output episodes-00000.mcap is missing"), "{:?}", e.status());
+    assert_eq!(actions(&e.run(&[])), ["skipped", "ran", "skipped"]);
 
     let f = e.dir().join("collect_test/manifest.parquet");
     let mut bytes = std::fs::read(&f).unwrap();
     bytes.push(0);
     std::fs::write(&f, bytes).unwrap();
     assert!(e.status()[1].1.contains("output manifest.parquet changed"));
-    assert_eq!(actions(&e.run(&[])), ["skipped", "ran"]);
+    assert_eq!(actions(&e.run(&[])), ["skipped", "ran", "skipped"]);
 
-    std::fs::remove_dir_all(e.dir().join("collect_train")).unwrap();
-    assert!(e.status()[0].1.contains("is missing"));
-    assert_eq!(actions(&e.run(&[])), ["ran", "skipped"]);
+    std::fs::remove_dir_all(e.dir().join("train")).unwrap();
+    assert!(e.status()[2].1.contains("is missing"));
+    assert_eq!(actions(&e.run(&[])), ["skipped", "skipped", "ran"]);
 }
 
 #[test]
@@ -175,105 +138,61 @@ fn a_stage_killed_mid_way_is_rerun_and_leaves_nothing_that_looks_finished() {
         .replace("episodes = 8", "episodes = 400")
         .replace("episodes_per_file = 100", "episodes_per_file = 1");
     let e = Exp::new(&text);
-    let mut child = e
-        .cmd("run", &["--quiet"])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut child = e.cmd("run", &["--quiet"]).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
     // Wait (no fixed sleep) until the stage has written into its temporary directory.
     let tmp_has_file = || {
-        std::fs::read_dir(e.dir())
-            .ok()
-            .into_iter()
-            .flatten()
-            .flatten()
-            .any(|d| {
-                d.file_name()
-                    .to_string_lossy()
-                    .starts_with(".tmp-collect_train")
-                    && std::fs::read_dir(d.path())
-                        .map(|r| {
-                            r.flatten()
-                                .any(|f| f.file_name().to_string_lossy().starts_with("episodes-"))
-                        })
-                        .unwrap_or(false)
-            })
+        std::fs::read_dir(e.dir()).ok().into_iter().flatten().flatten().any(|d| {
+            d.file_name().to_string_lossy().starts_with(".tmp-collect_train")
+                && std::fs::read_dir(d.path())
+                    .map(|r| r.flatten().any(|f| f.file_name().to_string_lossy().starts_with("episodes-")))
+                    .unwrap_or(false)
+        })
     };
     while !tmp_has_file() {
-        assert!(
-            child.try_wait().unwrap().is_none(),
-            "the run ended before it could be interrupted"
-        );
+        assert!(child.try_wait().unwrap().is_none(), "the run ended before it could be interrupted");
         std::thread::yield_now();
     }
     child.kill().unwrap(); // SIGKILL: no chance to clean up
     child.wait().unwrap();
 
-    assert!(
-        !e.dir().join("collect_train").exists(),
-        "an interrupted stage must not leave its output in place"
-    );
+    assert!(!e.dir().join("collect_train").exists(), "an interrupted stage must not leave its output in place");
     assert!(!e.dir().join(".stamps/collect_train.json").exists());
     assert_eq!(e.status()[0].1, "missing");
-    assert_eq!(actions(&e.run(&[])), ["ran", "ran"]);
+    assert_eq!(actions(&e.run(&[])), ["ran", "ran", "ran"]);
     let leftovers: Vec<_> = std::fs::read_dir(e.dir())
         .unwrap()
         .flatten()
         .map(|d| d.file_name().to_string_lossy().into_owned())
         .filter(|n| n.starts_with(".tmp-") || n.starts_with(".old-"))
         .collect();
-    assert!(
-        leftovers.is_empty(),
-        "temporary directories left behind: {leftovers:?}"
-    );
-    assert_eq!(
-        pve::dataset::Dataset::open(&e.dir().join("collect_train"))
-            .unwrap()
-            .manifest
-            .len(),
-        400
-    );
+    assert!(leftovers.is_empty(), "temporary directories left behind: {leftovers:?}");
+    assert_eq!(pve::dataset::Dataset::open(&e.dir().join("collect_train")).unwrap().manifest.len(), 400);
 
     // Output renamed into place but the stamp never written (killed in between): stale.
     std::fs::remove_file(e.dir().join(".stamps/collect_test.json")).unwrap();
     assert!(e.status()[1].1.contains("no stamp"));
-    assert_eq!(actions(&e.run(&[])), ["skipped", "ran"]);
+    assert_eq!(actions(&e.run(&[])), ["skipped", "ran", "skipped"]);
 }
 
 #[test]
 fn a_second_run_on_the_same_experiment_refuses() {
     let e = Exp::new(&smoke_text());
     std::fs::create_dir_all(e.dir()).unwrap();
-    let lock = std::fs::File::options()
-        .create(true)
-        .truncate(false)
-        .write(true)
-        .open(e.dir().join(".lock"))
-        .unwrap();
+    let lock = std::fs::File::options().create(true).truncate(false).write(true).open(e.dir().join(".lock")).unwrap();
     lock.try_lock().unwrap();
     let out = e.cmd("run", &[]).output().unwrap();
     assert!(!out.status.success());
-    assert!(
-        String::from_utf8_lossy(&out.stderr)
-            .contains("another pve run is working on experiment 'smoke'")
-    );
+    assert!(String::from_utf8_lossy(&out.stderr).contains("another pve run is working on experiment 'smoke'"));
     drop(lock);
-    assert_eq!(actions(&e.run(&[])), ["ran", "ran"]);
+    assert_eq!(actions(&e.run(&[])), ["ran", "ran", "ran"]);
 }
 
 fn run_err(text: &str) -> String {
     let e = Exp::new(text);
     let out = e.cmd("run", &[]).output().unwrap();
-    assert!(
-        !out.status.success(),
-        "pipeline should be rejected:\n{text}"
-    );
+    assert!(!out.status.success(), "pipeline should be rejected:\n{text}");
     let err = String::from_utf8_lossy(&out.stderr).into_owned();
-    assert!(
-        err.contains("exp.toml"),
-        "error does not name the file:\n{err}"
-    );
+    assert!(err.contains("exp.toml"), "error does not name the file:\n{err}");
     err
 }
 
@@ -281,22 +200,13 @@ fn run_err(text: &str) -> String {
 fn bad_pipeline_files_give_line_numbered_errors() {
     let good = smoke_text();
     let err = run_err(&good.replace("[collect.test]", "[collect.test]\nepisdoes = 3"));
-    assert!(
-        err.contains("unknown field `episdoes`") && err.contains("line "),
-        "{err}"
-    );
+    assert!(err.contains("unknown field `episdoes`") && err.contains("line "), "{err}");
 
     let err = run_err(&good.replace("size = 16 ", "size = \"big\" "));
-    assert!(
-        err.contains("invalid type") && err.contains("line "),
-        "{err}"
-    );
+    assert!(err.contains("invalid type") && err.contains("line "), "{err}");
 
     let err = run_err(&good.replace("task = \"pendulum\"", "task = \"acrobot\""));
-    assert!(
-        err.contains("unknown variant `acrobot`") && err.contains("line "),
-        "{err}"
-    );
+    assert!(err.contains("unknown variant `acrobot`") && err.contains("line "), "{err}");
 
     let err = run_err(&good.replace("[collect.test]\nepisodes = 4\n", "[collect.test]\n"));
     assert!(err.contains("missing field `episodes`"), "{err}");
@@ -312,10 +222,7 @@ fn bad_pipeline_files_give_line_numbered_errors() {
 
     let e = Exp::new(&good);
     let out = e.cmd("run", &["--only", "nonsense"]).output().unwrap();
-    assert!(
-        !out.status.success()
-            && String::from_utf8_lossy(&out.stderr).contains("unknown stage 'nonsense'")
-    );
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("unknown stage 'nonsense'"));
 }
 
 #[test]
@@ -325,22 +232,46 @@ fn shipped_pipelines_parse() {
     for entry in std::fs::read_dir(&dir).unwrap() {
         let path = entry.unwrap().path();
         let p = pve::pipeline::Pipeline::load(&path).unwrap();
-        assert_eq!(
-            format!("{}.toml", p.experiment),
-            path.file_name().unwrap().to_string_lossy()
-        );
+        assert_eq!(format!("{}.toml", p.experiment), path.file_name().unwrap().to_string_lossy());
         names.push(p.experiment);
     }
     names.sort();
-    assert_eq!(
-        names,
-        [
-            "ball-in-cup",
-            "cartpole-moving",
-            "cartpole-static",
-            "pendulum",
-            "quick",
-            "smoke"
-        ]
+    assert_eq!(names, ["ball-in-cup", "cartpole-moving", "cartpole-static", "pendulum", "quick", "smoke"]);
+}
+
+#[test]
+fn an_interrupted_training_resumes_from_its_checkpoint() {
+    let e = Exp::new(&smoke_text());
+    assert_eq!(actions(&e.run(&["--until", "collect_train"])), ["ran", "not selected", "not selected"]);
+    // What a training killed after its first checkpoint leaves behind.
+    let p = pve::pipeline::Pipeline::load(&e.file).unwrap();
+    let data = pve::train::TrainData::load(&e.dir().join("collect_train"), &p.train).unwrap();
+    let tmp = e.dir().join(".tmp-train-4242");
+    std::fs::create_dir_all(&tmp).unwrap();
+    let mut t = pve::train::Trainer::new(p.train.clone(), p.collect_train.task, 16, candle_core::Device::Cpu).unwrap();
+    let record = pve::train::TrainRecord {
+        format: "pve-train/1".into(),
+        task: t.task,
+        image_size: 16,
+        data_collect: serde_json::Value::Null,
+        config: t.cfg.clone(),
+        versions: pve::versions(),
+    };
+    let ckpt = tmp.join(pve::train::CHECKPOINT);
+    let _ = t.run(
+        &data,
+        |_| {},
+        |t| {
+            t.save_checkpoint(&ckpt, &record)?;
+            anyhow::bail!("killed")
+        },
     );
+    assert!(ckpt.exists());
+    let out = e.cmd("run", &["--json"]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["stages"][2]["action"], "ran");
+    assert!(v["stages"][2]["summary"].as_str().unwrap().ends_with("(resumed)"), "{v}");
+    assert!(!tmp.exists());
+    assert!(!e.dir().join("train").join(pve::train::CHECKPOINT).exists());
 }

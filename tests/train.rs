@@ -44,7 +44,10 @@ fn each_prior_matches_a_hand_computed_value() {
     assert_eq!(c.len(), 1);
     assert!(close(c[0], (-1.5f64).exp()));
     // Slowness does not depend on alpha; velocity terms scale with it.
-    assert!(close(val(priors::inertia(&priors::acceleration(&priors::velocity(&sp, 1.0).unwrap()).unwrap()).unwrap()), 2.5));
+    assert!(close(
+        val(priors::inertia(&priors::acceleration(&priors::velocity(&sp, 1.0).unwrap()).unwrap()).unwrap()),
+        2.5
+    ));
 }
 
 #[test]

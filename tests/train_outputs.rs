@@ -1,0 +1,251 @@
+//! `pve train` on a real (tiny) collected dataset: outputs, Python interop, resume, bad input.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use candle_core::Device;
+use pve::collect::{self, CollectArgs, CollectOptions};
+use pve::encoder::Encoder;
+use pve::priors::Prior;
+use pve::task::Task;
+use pve::train::{self, Convergence, TrainConfig, TrainData, Trainer};
+
+const BIN: &str = env!("CARGO_BIN_EXE_pve");
+
+fn dataset(dir: &Path, steps: u32) -> PathBuf {
+    let data = dir.join("data");
+    let args = CollectArgs { episodes: 6, steps, size: 16, seed: 3, ..CollectArgs::new(Task::Pendulum) };
+    collect::collect(&args, &data, &CollectOptions { workers: 2, shard: None, progress: false }).unwrap();
+    data
+}
+
+fn tiny_config() -> TrainConfig {
+    TrainConfig {
+        batch_sequences: 4,
+        ramp_steps: 4,
+        eval_every: 6,
+        log_every: 3,
+        checkpoint_every: 5,
+        validation_batches: 1,
+        phase1: Convergence { min_steps: 6, max_steps: 12, ..Default::default() },
+        phase2: Convergence { min_steps: 6, max_steps: 6, ..Default::default() },
+        ..Default::default()
+    }
+}
+
+fn write_config(dir: &Path, cfg: &TrainConfig) -> PathBuf {
+    let path = dir.join("train.toml");
+    std::fs::write(&path, toml::to_string(cfg).unwrap()).unwrap();
+    path
+}
+
+fn python() -> PathBuf {
+    if let Some(p) = std::env::var_os("PVE_PYTHON") {
+        return p.into();
+    }
+    let venv = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
+    assert!(venv.exists(), "no Python with safetensors/polars: run ./setup.sh test (or set PVE_PYTHON)");
+    venv
+}
+
+#[test]
+fn pve_train_writes_a_model_python_can_load_and_a_complete_log() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = dataset(tmp.path(), 12);
+    let out = tmp.path().join("model");
+    let cfg = write_config(tmp.path(), &tiny_config());
+    let st = Command::new(BIN)
+        .args(["train", "--data", data.to_str().unwrap(), "--out", out.to_str().unwrap()])
+        .args(["--config", cfg.to_str().unwrap(), "--seed", "4"])
+        .output()
+        .unwrap();
+    assert!(st.status.success(), "{}", String::from_utf8_lossy(&st.stderr));
+    let mut names: Vec<String> =
+        std::fs::read_dir(&out).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    names.sort();
+    assert_eq!(names, ["config.json", "log.parquet", "model.safetensors"], "no checkpoint or temporary left");
+
+    let (enc, meta) = Encoder::load(&out.join("model.safetensors"), &Device::Cpu).unwrap();
+    assert_eq!((enc.shape.image_size, enc.shape.state_dim), (16, 5));
+    assert_eq!(meta["seed"], "4");
+    let record: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("config.json")).unwrap()).unwrap();
+    assert_eq!(record["config"]["seed"], 4);
+    assert_eq!(record["config"]["weights"]["inertia"], 0.1, "paper weights resolved for the pendulum");
+    assert_eq!(record["versions"]["mujoco"], pve::sim::mujoco_version());
+    assert!(record["versions"]["candle-core"].is_string());
+
+    // The log: one row per logged step (first step and every 3rd), all columns present.
+    let rows = train::read_log(&out.join("log.parquet")).unwrap();
+    let steps: Vec<u64> = rows.iter().map(|r| r["step"].unwrap() as u64).collect();
+    assert_eq!(steps, [0, 2, 5, 8, 11, 14, 17]);
+    for r in &rows {
+        for key in ["alpha", "lr", "wall_s", "total", "variation", "variation_weight", "variation_grad_norm"] {
+            assert!(r[key].is_some(), "step {:?}: {key} missing", r["step"]);
+        }
+        let phase1 = r["phase"] == Some(1.0);
+        assert_eq!(phase1, r["alpha"] == Some(0.0));
+        assert_eq!(r["inertia"].is_some(), !phase1, "velocity priors only in phase 2");
+        assert_eq!(r["controllability"], None, "weight 0: inactive");
+    }
+    assert!(rows.iter().filter(|r| r["val_total"].is_some()).count() == 3);
+
+    let py = Command::new(python())
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/read_model.py"))
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(py.status.success(), "{}", String::from_utf8_lossy(&py.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&py.stdout).unwrap();
+    assert_eq!(v["shapes"]["conv1.weight"], serde_json::json!([16, 3, 5, 5]));
+    assert_eq!(v["shapes"]["fc1.weight"], serde_json::json!([128, 64 * 2 * 2]));
+    assert_eq!(v["shapes"]["fc3.bias"], serde_json::json!([5]));
+    assert_eq!(v["dtype"], "float32");
+    assert_eq!(v["metadata"]["state_dim"], "5");
+    assert_eq!(v["log_rows"], 7);
+}
+
+#[test]
+fn training_is_deterministic_and_resume_continues_exactly() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data_dir = dataset(tmp.path(), 12);
+    let cfg = tiny_config();
+    let data = TrainData::load(&data_dir, &cfg).unwrap();
+    let run_all = || {
+        let mut t = Trainer::new(cfg.clone(), Task::Pendulum, 16, Device::Cpu).unwrap();
+        t.run(&data, |_| {}, |_| Ok(())).unwrap();
+        t
+    };
+    let (a, b) = (run_all(), run_all());
+    let flat = |t: &Trainer| -> Vec<f32> {
+        t.enc.params.iter().flat_map(|(_, v)| v.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap()).collect()
+    };
+    assert_eq!(flat(&a), flat(&b), "same seed, same weights");
+
+    // Interrupt after the checkpoint at step 10 (phase 1), resume in a fresh trainer.
+    let ckpt = tmp.path().join("checkpoint.safetensors");
+    let mut first = Trainer::new(cfg.clone(), Task::Pendulum, 16, Device::Cpu).unwrap();
+    let record_path = tmp.path().join("unused");
+    let _ = record_path;
+    let err = first
+        .run(
+            &data,
+            |_| {},
+            |t| {
+                t.save_checkpoint(&ckpt, &record(t))?;
+                anyhow::bail!("interrupted at step {}", t.progress.step)
+            },
+        )
+        .unwrap_err();
+    assert_eq!(err.to_string(), "interrupted at step 5");
+    let mut resumed = Trainer::new(cfg.clone(), Task::Pendulum, 16, Device::Cpu).unwrap();
+    resumed.load_checkpoint(&ckpt, &record(&resumed)).unwrap();
+    assert_eq!(resumed.progress.step, 5);
+    resumed.run(&data, |_| {}, |_| Ok(())).unwrap();
+    assert_eq!(flat(&resumed), flat(&a), "resumed training ends where the uninterrupted one does");
+    let steps = |t: &Trainer| t.progress.log.iter().map(|r| (r.step, r.total.to_bits())).collect::<Vec<_>>();
+    assert_eq!(steps(&resumed), steps(&a));
+
+    // A checkpoint from another configuration is refused.
+    let other = TrainConfig { learning_rate: 0.01, ..cfg.clone() };
+    let mut t = Trainer::new(other, Task::Pendulum, 16, Device::Cpu).unwrap();
+    let e = t.load_checkpoint(&ckpt, &record(&t)).unwrap_err().to_string();
+    assert!(e.contains("another configuration"), "{e}");
+}
+
+fn record(t: &Trainer) -> train::TrainRecord {
+    train::TrainRecord {
+        format: "pve-train/1".into(),
+        task: t.task,
+        image_size: t.enc.shape.image_size,
+        data_collect: serde_json::Value::Null,
+        config: t.cfg.clone(),
+        versions: pve::versions(),
+    }
+}
+
+#[test]
+fn auto_weights_balance_the_gradient_norms() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data_dir = dataset(tmp.path(), 12);
+    let cfg = TrainConfig { weights: train::Weights::Auto, auto_rate: 1.0, ..tiny_config() };
+    let data = TrainData::load(&data_dir, &cfg).unwrap();
+    let mut t = Trainer::new(cfg, Task::Pendulum, 16, Device::Cpu).unwrap();
+    let mut rows = Vec::new();
+    t.run(&data, |r| rows.push(r.clone()), |_| Ok(())).unwrap();
+    // With rate 1 each measured step sets w_i = |grad variation| / |grad L_i| exactly.
+    let last = rows.iter().rev().find(|r| r.phase == 2 && r.grad_norm[2].is_some()).unwrap();
+    let g = |p: Prior| last.grad_norm[p as usize].unwrap();
+    for p in [Prior::Slowness, Prior::Inertia, Prior::InertiaAbs, Prior::Conservation] {
+        let weighted = t.progress.weights[&p] * g(p);
+        assert!(
+            (weighted / g(Prior::Variation) - 1.0).abs() < 1e-9,
+            "{p:?}: weighted grad {weighted} vs {}",
+            g(Prior::Variation)
+        );
+    }
+    assert_eq!(t.progress.weights[&Prior::Variation], 1.0);
+    assert!(!t.progress.weights.contains_key(&Prior::Controllability), "not a pendulum prior");
+}
+
+fn train_err(data: &Path, out: &Path, cfg: &TrainConfig, extra: &[&str]) -> String {
+    let c = write_config(out.parent().unwrap(), cfg);
+    let st = Command::new(BIN)
+        .args([
+            "train",
+            "--data",
+            data.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--config",
+            c.to_str().unwrap(),
+        ])
+        .args(extra)
+        .output()
+        .unwrap();
+    assert!(!st.status.success());
+    String::from_utf8_lossy(&st.stderr).into_owned()
+}
+
+#[test]
+fn bad_training_input_is_a_clear_error() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = dataset(tmp.path(), 8);
+    let out = tmp.path().join("out");
+
+    let e = train_err(&data, &out, &tiny_config(), &[]);
+    assert!(e.contains("has 8 steps, shorter than train.sequence_length = 10"), "{e}");
+
+    let cfg = TrainConfig { sequence_length: 5, learning_rate: 1e30, ..tiny_config() };
+    let e = train_err(&data, &tmp.path().join("nan"), &cfg, &[]);
+    assert!(e.contains("step ") && e.contains("is NaN") || e.contains("is inf"), "{e}");
+    assert!(!tmp.path().join("nan/model.safetensors").exists(), "a failed training leaves no model");
+
+    let cfg = TrainConfig { sequence_length: 5, ..tiny_config() };
+    let e = train_err(&data, &tmp.path().join("none"), &cfg, &["--resume"]);
+    assert!(e.contains("no checkpoint"), "{e}");
+    std::fs::create_dir_all(tmp.path().join("corrupt")).unwrap();
+    std::fs::write(tmp.path().join("corrupt/checkpoint.safetensors"), b"garbage").unwrap();
+    let e = train_err(&data, &tmp.path().join("corrupt"), &cfg, &["--resume"]);
+    assert!(e.contains("checkpoint") && e.contains("missing or corrupt"), "{e}");
+    let e = train_err(&data, &tmp.path().join("corrupt"), &cfg, &[]);
+    assert!(e.contains("is not empty"), "{e}");
+
+    std::fs::write(tmp.path().join("bad.toml"), "learning_rat = 0.1\n").unwrap();
+    let st = Command::new(BIN)
+        .args(["train", "--data", data.to_str().unwrap(), "--out", tmp.path().join("x").to_str().unwrap()])
+        .args(["--config", tmp.path().join("bad.toml").to_str().unwrap()])
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&st.stderr);
+    assert!(e.contains("bad.toml") && e.contains("line 1") && e.contains("unknown field `learning_rat`"), "{e}");
+
+    // A model for 16 px frames cannot train on 24 px ones.
+    let big = tmp.path().join("big");
+    let args = CollectArgs { episodes: 2, steps: 12, size: 24, seed: 1, ..CollectArgs::new(Task::Pendulum) };
+    collect::collect(&args, &big, &CollectOptions { workers: 1, shard: None, progress: false }).unwrap();
+    let data24 = TrainData::load(&big, &tiny_config()).unwrap();
+    let mut t = Trainer::new(tiny_config(), Task::Pendulum, 16, Device::Cpu).unwrap();
+    let e = t.run(&data24, |_| {}, |_| Ok(())).unwrap_err().to_string();
+    assert!(e.contains("dataset images are 24 px, the model expects 16 px"), "{e}");
+}
