@@ -68,6 +68,8 @@ impl EncoderShape {
 pub struct Encoder {
     pub shape: EncoderShape,
     pub params: Vec<(String, Var)>,
+    /// Use plain candle ops even where the fast CPU convolution applies (tests compare both).
+    pub reference: bool,
 }
 
 impl Encoder {
@@ -86,22 +88,35 @@ impl Encoder {
             params.push((format!("{name}.weight"), Var::from_tensor(&w)?));
             params.push((format!("{name}.bias"), Var::from_tensor(&b)?));
         }
-        Ok(Encoder { shape, params })
+        Ok(Encoder { shape, params, reference: false })
     }
 
     fn param(&self, i: usize) -> &Tensor {
         self.params[i].1.as_tensor()
     }
 
-    /// `images`: N x 3 x H x W in [0, 1]. Returns N x k position states.
+    /// `images`: N x H x W x 3 (NHWC, as frames are stored) in [0, 1]. Returns N x k position
+    /// states. On the CPU in f32 the convolutions run as [`crate::conv`]'s fused ops; otherwise
+    /// (GPU, f64 gradient checks, or `reference = true`) as plain candle ops.
     pub fn forward(&self, images: &Tensor) -> Result<Tensor> {
+        let fast = !self.reference && images.device().is_cpu() && images.dtype() == DType::F32;
         let mut x = images.clone();
-        for layer in 0..3 {
-            let (w, b) = (self.param(2 * layer), self.param(2 * layer + 1));
-            x = x.conv2d(w, PADDING, STRIDE, 1, 1)?;
-            x = x.broadcast_add(&b.reshape((1, b.dim(0)?, 1, 1))?)?.relu()?;
+        if fast {
+            for layer in 0..3 {
+                let (w, b) = (self.param(2 * layer), self.param(2 * layer + 1));
+                x = crate::conv::conv_relu(&x, w, b, STRIDE, PADDING, layer > 0)?;
+            }
+            // NHWC -> NCHW so the features flatten in PyTorch's (C, H, W) order.
+            x = x.permute((0, 3, 1, 2))?;
+        } else {
+            x = x.permute((0, 3, 1, 2))?.contiguous()?;
+            for layer in 0..3 {
+                let (w, b) = (self.param(2 * layer), self.param(2 * layer + 1));
+                x = x.conv2d(w, PADDING, STRIDE, 1, 1)?;
+                x = x.broadcast_add(&b.reshape((1, b.dim(0)?, 1, 1))?)?.relu()?;
+            }
         }
-        x = x.flatten_from(1)?;
+        x = x.contiguous()?.flatten_from(1)?;
         for layer in 3..6 {
             let (w, b) = (self.param(2 * layer), self.param(2 * layer + 1));
             x = x.matmul(&w.t()?)?.broadcast_add(b)?;

@@ -13,6 +13,7 @@ pub mod collect;
 mod crate_versions {
     include!(concat!(env!("OUT_DIR"), "/versions.rs"));
 }
+pub mod conv;
 pub mod dataset;
 pub mod encoder;
 pub mod episode;

@@ -193,6 +193,9 @@ enum BenchCmd {
     },
 }
 
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 fn main() -> ExitCode {
     // Mesa's llvmpipe splits each frame over its own threads, which for small frames costs more
     // than it gains and fights our one-renderer-per-worker parallelism: rasterise inline.

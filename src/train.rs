@@ -271,7 +271,7 @@ impl TrainData {
     }
 }
 
-/// B sequences of T consecutive steps: images (B*T) x 3 x H x W in [0, 1], actions B x T x A.
+/// B sequences of T consecutive steps: images (B*T) x H x W x 3 in [0, 1], actions B x T x A.
 pub struct Batch {
     pub images: Tensor,
     pub actions: Tensor,
@@ -292,20 +292,17 @@ pub fn sample_batch(episodes: &[Episode], cfg: &TrainConfig, stream: u64, step: 
         let ep = &episodes[rng.random_range(0..episodes.len())];
         let start = rng.random_range(0..=ep.steps - t);
         for k in 0..t {
-            // HWC u8 -> CHW f32 in [0, 1].
-            let src = ep.image(start + k);
+            // HWC u8 -> HWC f32 in [0, 1].
             let dst = &mut images[(s * t + k) * 3 * frame..(s * t + k + 1) * 3 * frame];
-            for (p, px) in src.chunks_exact(3).enumerate() {
-                for c in 0..3 {
-                    dst[c * frame + p] = px[c] as f32 * (1.0 / 255.0);
-                }
+            for (d, &p) in dst.iter_mut().zip(ep.image(start + k)) {
+                *d = p as f32 * (1.0 / 255.0);
             }
             actions.extend(ep.action(start + k).iter().map(|&a| a as f32));
         }
     }
     let noise: Vec<f32> = (0..b * t * cfg.state_dim).map(|_| StandardNormal.sample(&mut rng)).collect::<Vec<f32>>();
     Ok(Batch {
-        images: Tensor::from_vec(images, (b * t, 3, size, size), device)?,
+        images: Tensor::from_vec(images, (b * t, size, size, 3), device)?,
         actions: Tensor::from_vec(actions, (b, t, adim), device)?,
         noise: (Tensor::from_vec(noise, (b, t, cfg.state_dim), device)? * cfg.noise_std)?,
     })
@@ -680,7 +677,10 @@ impl Trainer {
         m.insert("alpha".into(), self.cfg.alpha.to_string());
         m.insert("task".into(), self.task.name().into());
         m.insert("seed".into(), self.cfg.seed.to_string());
-        m.insert("input".into(), "N x 3 x H x W float32 RGB in [0, 1]".into());
+        m.insert(
+            "input".into(),
+            "N x H x W x 3 float32 RGB in [0, 1] (NHWC); features flatten in (C, H, W) order".into(),
+        );
         m.insert("record".into(), serde_json::to_string(record)?);
         Ok(m)
     }

@@ -68,7 +68,7 @@ fn tiny_batch(b: usize, t: usize, size: usize, k: usize) -> Batch {
     let actions: Vec<f64> = (0..b * t).map(|i| ((i * 37) % 11) as f64 / 5.0 - 1.0).collect();
     let noise: Vec<f64> = (0..b * t * k).map(|i| ((i * 53) % 17) as f64 / 17.0 * 0.02 - 0.01).collect();
     Batch {
-        images: Tensor::from_vec(images, (b * t, 3, size, size), &d).unwrap(),
+        images: Tensor::from_vec(images, (b * t, size, size, 3), &d).unwrap(),
         actions: Tensor::from_vec(actions, (b, t, 1), &d).unwrap(),
         noise: Tensor::from_vec(noise, (b, t, k), &d).unwrap(),
     }
@@ -210,13 +210,8 @@ fn encode_all(enc: &Encoder, eps: &[Episode]) -> (Vec<Vec<f64>>, Vec<Vec<f64>>) 
     let mut states = Vec::new();
     let mut targets = Vec::new();
     for ep in eps {
-        let px: Vec<f32> = (0..ep.steps)
-            .flat_map(|t| {
-                let img = ep.image(t);
-                (0..3).flat_map(move |c| img.chunks(3).map(move |p| p[c] as f32 / 255.0))
-            })
-            .collect();
-        let x = Tensor::from_vec(px, (ep.steps, 3, size, size), &Device::Cpu).unwrap();
+        let px: Vec<f32> = ep.images.iter().map(|&p| p as f32 / 255.0).collect();
+        let x = Tensor::from_vec(px, (ep.steps, size, size, 3), &Device::Cpu).unwrap();
         let sp = enc.forward(&x).unwrap().to_dtype(DType::F64).unwrap().to_vec2::<f64>().unwrap();
         states.extend(sp);
         targets.extend((0..ep.steps).map(|t| ep.target(t).to_vec()));

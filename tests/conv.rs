@@ -1,0 +1,160 @@
+//! The fast CPU convolution op against candle's reference ops: values, gradients, odd shapes,
+//! batch 1, thread-count independence, and whole training runs.
+
+use candle_core::{DType, Device, Tensor, Var};
+use pve::conv::conv_relu;
+use pve::task::Task;
+use pve::train::{Convergence, TrainConfig, Trainer, sample_batch};
+use rand::{Rng, SeedableRng};
+
+fn random(shape: &[usize], seed: u64, scale: f32) -> Tensor {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let n: usize = shape.iter().product();
+    let v: Vec<f32> = (0..n).map(|_| rng.random_range(-scale..scale)).collect();
+    Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+}
+
+fn flat(t: &Tensor) -> Vec<f32> {
+    t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+}
+
+fn assert_close(a: &[f32], b: &[f32], what: &str) {
+    assert_eq!(a.len(), b.len(), "{what}: lengths");
+    let scale = b.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-6);
+    let err = a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+    assert!(err <= 1e-4 * scale, "{what}: max error {err} (scale {scale})");
+}
+
+/// relu(conv(x) + b) in NHWC through candle's own ops.
+fn reference(x: &Tensor, w: &Tensor, b: &Tensor, stride: usize, pad: usize) -> Tensor {
+    let y = x.permute((0, 3, 1, 2)).unwrap().contiguous().unwrap().conv2d(w, pad, stride, 1, 1).unwrap();
+    let y = y.broadcast_add(&b.reshape((1, b.dim(0).unwrap(), 1, 1)).unwrap()).unwrap().relu().unwrap();
+    y.permute((0, 2, 3, 1)).unwrap().contiguous().unwrap()
+}
+
+/// (y, dx, dw, db) of loss = sum(y * r) for a fixed random r.
+fn run(fast: bool, shape: (usize, usize, usize, usize, usize), stride: usize, pad: usize) -> Vec<Vec<f32>> {
+    let (n, h, w, cin, cout) = shape;
+    let x = Var::from_tensor(&random(&[n, h, w, cin], 1, 1.0)).unwrap();
+    let wt = Var::from_tensor(&random(&[cout, cin, 5, 5], 2, 0.3)).unwrap();
+    let b = Var::from_tensor(&random(&[cout], 3, 0.1)).unwrap();
+    let y = if fast {
+        conv_relu(x.as_tensor(), wt.as_tensor(), b.as_tensor(), stride, pad, true).unwrap()
+    } else {
+        reference(x.as_tensor(), wt.as_tensor(), b.as_tensor(), stride, pad)
+    };
+    let r = random(y.dims(), 4, 1.0);
+    let grads = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+    vec![flat(&y), flat(grads.get(&x).unwrap()), flat(grads.get(&wt).unwrap()), flat(grads.get(&b).unwrap())]
+}
+
+#[test]
+fn fast_conv_matches_candle_values_and_gradients() {
+    let shapes = [
+        (1, 8, 8, 3, 4),      // batch 1
+        (3, 13, 11, 5, 7),    // odd sizes, non-square
+        (20, 16, 16, 16, 32), // more images than work groups
+        (2, 5, 5, 3, 2),      // smaller than the kernel's reach
+    ];
+    for shape in shapes {
+        for (stride, pad) in [(2, 2), (1, 0), (2, 0)] {
+            if shape.1 + 2 * pad < 5 {
+                continue;
+            }
+            let (f, r) = (run(true, shape, stride, pad), run(false, shape, stride, pad));
+            for (i, what) in ["output", "input grad", "weight grad", "bias grad"].iter().enumerate() {
+                assert_close(&f[i], &r[i], &format!("{shape:?} stride {stride} pad {pad}: {what}"));
+            }
+        }
+    }
+}
+
+#[test]
+fn the_image_gets_no_gradient_but_the_weights_do() {
+    let x = Var::from_tensor(&random(&[2, 8, 8, 3], 1, 1.0)).unwrap();
+    let w = Var::from_tensor(&random(&[4, 3, 5, 5], 2, 0.3)).unwrap();
+    let b = Var::from_tensor(&random(&[4], 3, 0.1)).unwrap();
+    let y = conv_relu(x.as_tensor(), w.as_tensor(), b.as_tensor(), 2, 2, false).unwrap();
+    let grads = y.sum_all().unwrap().backward().unwrap();
+    assert!(grads.get(&x).is_none());
+    assert!(grads.get(&w).is_some() && grads.get(&b).is_some());
+}
+
+#[test]
+fn results_do_not_depend_on_the_thread_count() {
+    let in_pool = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        pool.install(|| run(true, (37, 16, 16, 16, 32), 2, 2))
+    };
+    let (one, two) = (in_pool(1), in_pool(2));
+    assert_eq!(one, two, "1 and 2 threads must give the same bits");
+}
+
+#[test]
+fn training_with_the_fast_op_follows_the_reference_loss_curve() {
+    let cfg = TrainConfig {
+        state_dim: 3,
+        batch_sequences: 6,
+        ramp_steps: 5,
+        eval_every: 1000,
+        log_every: 1,
+        phase1: Convergence { min_steps: 8, max_steps: 8, ..Default::default() },
+        phase2: Convergence { min_steps: 8, max_steps: 8, ..Default::default() },
+        ..Default::default()
+    };
+    let episodes: Vec<_> = (0..4)
+        .map(|id| {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(id);
+            pve::episode::Episode {
+                id: id as u32,
+                steps: 12,
+                size: 20,
+                nq: 1,
+                nv: 1,
+                action_dim: 1,
+                n_targets: 0,
+                images: (0..12 * 20 * 20 * 3).map(|_| rng.random::<u8>()).collect(),
+                time: vec![0.0; 12],
+                qpos: vec![0.0; 12],
+                qvel: vec![0.0; 12],
+                targets: vec![],
+                actions: (0..12).map(|_| rng.random_range(-1.0..1.0)).collect(),
+                rewards: vec![0.0; 12],
+            }
+        })
+        .collect();
+    // Along one training run (phase 1, then phase 2 with all priors), at every step both
+    // implementations evaluate every prior and its gradient from the same parameters.
+    let mut t = Trainer::new(cfg.clone(), Task::Pendulum, 20, Device::Cpu).unwrap();
+    let active = cfg.clone().resolve(Task::Pendulum).active(Task::Pendulum);
+    for step in 0..16u64 {
+        let batch = sample_batch(&episodes, &cfg, 1, step, &Device::Cpu).unwrap();
+        if step == 8 {
+            t.progress.phase = 2;
+            t.progress.phase_start = 8;
+        }
+        t.progress.step = step;
+        let alpha = t.alpha();
+        let mut eval = |reference: bool| -> Vec<(f64, Vec<f32>)> {
+            t.enc.reference = reference;
+            pve::train::losses(&t.enc, &batch, alpha, &active)
+                .unwrap()
+                .iter()
+                .map(|(_, l)| {
+                    let g = l.backward().unwrap();
+                    let grad: Vec<f32> = t.enc.params.iter().flat_map(|(_, v)| flat(g.get(v).unwrap())).collect();
+                    (l.to_scalar::<f32>().unwrap() as f64, grad)
+                })
+                .collect()
+        };
+        let (fast, slow) = (eval(false), eval(true));
+        assert_eq!(fast.len(), if alpha == 0.0 { 2 } else { 5 });
+        for (i, ((lf, gf), (ls, gs))) in fast.iter().zip(&slow).enumerate() {
+            assert!((lf - ls).abs() <= 1e-5 * ls.abs().max(1e-3), "step {step} prior {i}: {lf} vs {ls}");
+            assert_close(gf, gs, &format!("step {step} prior {i} gradient"));
+        }
+        t.enc.reference = false;
+        t.step(&batch, false).unwrap();
+    }
+    let _ = DType::F32;
+}
