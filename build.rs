@@ -39,14 +39,23 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "src/encoder.rs",
         "src/priors.rs",
         "src/train.rs",
+        "src/conv.rs",
         "src/dataset.rs",
         "src/mcap_file.rs",
         "src/episode.rs",
         "src/proto.rs",
         "Cargo.lock",
     ];
+    let encode_files =
+        ["src/encode.rs", "src/encoder.rs", "src/conv.rs", "src/dataset.rs", "src/mcap_file.rs", "Cargo.lock"];
+    let probe_files = ["src/probe.rs", "src/encode.rs", "src/train.rs", "Cargo.lock"];
     let mut consts = String::new();
-    for (name, files) in [("COLLECT", &collect_files[..]), ("TRAIN", &train_files[..])] {
+    for (name, files) in [
+        ("COLLECT", &collect_files[..]),
+        ("TRAIN", &train_files[..]),
+        ("ENCODE", &encode_files[..]),
+        ("PROBE", &probe_files[..]),
+    ] {
         let mut h = Sha256::new();
         for f in files {
             println!("cargo::rerun-if-changed={f}");

@@ -15,12 +15,14 @@ mod crate_versions {
 }
 pub mod conv;
 pub mod dataset;
+pub mod encode;
 pub mod encoder;
 pub mod episode;
 pub mod inspect;
 pub mod mcap_file;
 pub mod pipeline;
 pub mod priors;
+pub mod probe;
 pub mod proto;
 pub mod runner;
 pub mod sim;

@@ -38,6 +38,33 @@ enum Command {
         #[arg(long)]
         resume: bool,
     },
+    /// Encode episodes into position/velocity states (Parquet), with the trained and the untrained encoder.
+    Encode {
+        /// A train output directory (with model.safetensors).
+        #[arg(long)]
+        model: PathBuf,
+        /// The training-split dataset.
+        #[arg(long)]
+        train: PathBuf,
+        /// The test-split dataset.
+        #[arg(long)]
+        test: PathBuf,
+        /// Output directory for {trained,random}_{train,test}.parquet.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Regress true positions/velocities from encoded states (the paper's Table 1), GTC, KNN-MSE.
+    Probe {
+        /// An encode output directory.
+        #[arg(long)]
+        encoded: PathBuf,
+        /// Output directory for metrics.parquet and report.md.
+        #[arg(long)]
+        out: PathBuf,
+        /// A TOML file of probe settings (the keys of a pipeline's [probe] section).
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
     /// Summarise a dataset directory or one episode .mcap file.
     Inspect {
         /// A dataset directory (with manifest.parquet) or an episodes-NNNNN.mcap file.
@@ -257,6 +284,21 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 r.final_val.unwrap_or(f64::NAN),
                 out.join(pve::train::MODEL).display()
             );
+        }
+        Command::Encode { model, train, test, out } => {
+            let r = pve::encode::encode(&model, &train, &test, &out)?;
+            println!("encode: {} frames in {:.1} s into {}", r.frames, r.seconds, out.display());
+        }
+        Command::Probe { encoded, out, config } => {
+            let cfg: pve::probe::ProbeConfig = match &config {
+                Some(path) => {
+                    let text = std::fs::read_to_string(path)
+                        .map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))?;
+                    toml::from_str(&text).map_err(|e| anyhow::anyhow!("in {}: {e}", path.display()))?
+                }
+                None => Default::default(),
+            };
+            print!("{}", pve::probe::probe(&encoded, &out, &cfg)?.markdown);
         }
         Command::Inspect { path, sheet, sheet_rows } => {
             print!("{}", pve::inspect::inspect(&path)?);

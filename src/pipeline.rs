@@ -7,6 +7,7 @@ use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
 
 use crate::collect::CollectArgs;
+use crate::probe::ProbeConfig;
 use crate::task::Task;
 use crate::train::TrainConfig;
 
@@ -17,16 +18,20 @@ pub enum Stage {
     CollectTrain,
     CollectTest,
     Train,
+    Encode,
+    Probe,
 }
 
 impl Stage {
-    pub const ALL: [Stage; 3] = [Stage::CollectTrain, Stage::CollectTest, Stage::Train];
+    pub const ALL: [Stage; 5] = [Stage::CollectTrain, Stage::CollectTest, Stage::Train, Stage::Encode, Stage::Probe];
 
     pub fn name(self) -> &'static str {
         match self {
             Stage::CollectTrain => "collect_train",
             Stage::CollectTest => "collect_test",
             Stage::Train => "train",
+            Stage::Encode => "encode",
+            Stage::Probe => "probe",
         }
     }
 
@@ -42,6 +47,8 @@ impl Stage {
         match self {
             Stage::CollectTrain | Stage::CollectTest => &[],
             Stage::Train => &[Stage::CollectTrain],
+            Stage::Encode => &[Stage::Train, Stage::CollectTrain, Stage::CollectTest],
+            Stage::Probe => &[Stage::Encode],
         }
     }
 
@@ -51,6 +58,8 @@ impl Stage {
             Stage::CollectTrain => "train",
             Stage::CollectTest => "test",
             Stage::Train => return format!("train.{field}"),
+            Stage::Encode => return format!("encode.{field}"),
+            Stage::Probe => return format!("probe.{field}"),
         };
         match field {
             "episodes" | "seed" => format!("collect.{split}.{field}"),
@@ -64,6 +73,8 @@ impl Stage {
         match self {
             Stage::CollectTrain | Stage::CollectTest => crate::code_hash::COLLECT,
             Stage::Train => crate::code_hash::TRAIN,
+            Stage::Encode => crate::code_hash::ENCODE,
+            Stage::Probe => crate::code_hash::PROBE,
         }
     }
 }
@@ -76,6 +87,8 @@ struct PipelineFile {
     collect: CollectSection,
     #[serde(default)]
     train: TrainConfig,
+    #[serde(default)]
+    probe: ProbeConfig,
 }
 
 #[derive(Debug, Deserialize)]
@@ -123,6 +136,7 @@ pub struct Pipeline {
     pub collect_train: CollectArgs,
     pub collect_test: CollectArgs,
     pub train: TrainConfig,
+    pub probe: ProbeConfig,
 }
 
 /// The resolved configuration of one stage, as recorded in its stamp.
@@ -131,6 +145,9 @@ pub struct Pipeline {
 pub enum StageConfig {
     Collect(CollectArgs),
     Train(TrainConfig),
+    /// Encode has no settings of its own: it follows the model and the datasets.
+    Encode {},
+    Probe(ProbeConfig),
 }
 
 impl Pipeline {
@@ -173,7 +190,7 @@ impl Pipeline {
         );
         let train = file.train.resolve(c.task);
         train.validate(c.task).context("invalid [train] settings")?;
-        Ok(Pipeline { experiment: name, collect_train, collect_test, train })
+        Ok(Pipeline { experiment: name, collect_train, collect_test, train, probe: file.probe })
     }
 
     pub fn config(&self, stage: Stage) -> StageConfig {
@@ -181,6 +198,8 @@ impl Pipeline {
             Stage::CollectTrain => StageConfig::Collect(self.collect_train.clone()),
             Stage::CollectTest => StageConfig::Collect(self.collect_test.clone()),
             Stage::Train => StageConfig::Train(self.train.clone()),
+            Stage::Encode => StageConfig::Encode {},
+            Stage::Probe => StageConfig::Probe(self.probe.clone()),
         }
     }
 }

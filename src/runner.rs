@@ -250,6 +250,33 @@ impl Runner {
                 let r = collect::collect(&args, &tmp, &CollectOptions { progress, ..Default::default() })?;
                 format!("{} episodes, {} frames, {:.0} frames/s", r.episodes, r.frames, r.frames_per_second())
             }
+            StageConfig::Encode {} => {
+                let r = crate::encode::encode(
+                    &self.output_dir(Stage::Train),
+                    &self.output_dir(Stage::CollectTrain),
+                    &self.output_dir(Stage::CollectTest),
+                    &tmp,
+                )?;
+                format!("{} frames, {:.0} frames/s", r.frames, r.frames as f64 / r.seconds.max(1e-9))
+            }
+            StageConfig::Probe(cfg) => {
+                let r = crate::probe::probe(&self.output_dir(Stage::Encode), &tmp, &cfg)?;
+                if !opts.quiet {
+                    println!("{}", r.markdown);
+                }
+                let mean = |name: &str| {
+                    r.results
+                        .iter()
+                        .find(|x| x.encoder == name)
+                        .map_or(f64::NAN, |x| x.mse.iter().sum::<f64>() / x.mse.len() as f64)
+                };
+                format!(
+                    "mean test MSE: trained {:.4}, random {:.4}, true state {:.4}",
+                    mean("trained"),
+                    mean("random"),
+                    mean("true_state")
+                )
+            }
             StageConfig::Train(cfg) => {
                 let data = self.output_dir(Stage::CollectTrain);
                 let r = train::train(&data, &tmp, &cfg, &train::TrainOptions { resume: resumed, progress })?;

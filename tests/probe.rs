@@ -1,0 +1,112 @@
+//! Encode and probe: the regressor learns a known mapping and fails on noise; GTC and KNN-MSE
+//! equal hand-computed values; the encode table has one row per frame with its columns.
+
+use candle_core::{DType, Device};
+use pve::collect::{self, CollectArgs, CollectOptions};
+use pve::encode;
+use pve::encoder::{Encoder, EncoderShape};
+use pve::probe::{self, ProbeConfig};
+use pve::task::Task;
+use rand::{Rng, SeedableRng};
+
+fn quick_cfg() -> ProbeConfig {
+    ProbeConfig { epochs: 60, batch_size: 64, hidden: 64, ..Default::default() }
+}
+
+#[test]
+fn probe_recovers_a_linear_map_and_not_noise() {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+    let (n_tr, n_te, ds, dy) = (1500, 300, 4, 2);
+    let draw = |n: usize, rng: &mut rand_chacha::ChaCha8Rng| {
+        let s: Vec<f64> = (0..n * ds).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let y: Vec<f64> = s
+            .chunks(ds)
+            .flat_map(|r| {
+                [
+                    2.0 * r[0] - r[1] + 0.01 * rng.random_range(-1.0..1.0),
+                    0.5 * r[2] + r[3] + 0.01 * rng.random_range(-1.0..1.0),
+                ]
+            })
+            .collect();
+        (s, y)
+    };
+    let (s_tr, y_tr) = draw(n_tr, &mut rng);
+    let (s_te, y_te) = draw(n_te, &mut rng);
+    let r = probe::probe_states(&quick_cfg(), "linear", &s_tr, &y_tr, &s_te, &y_te, ds, dy).unwrap();
+    assert!(r.mse.iter().all(|&m| m < 0.01), "linear+noise map: test MSE {:?}", r.mse);
+
+    // Targets independent of the states: nothing to learn, MSE near the target variance (1).
+    let noise_tr: Vec<f64> = (0..n_tr * dy).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let noise_te: Vec<f64> = (0..n_te * dy).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let r = probe::probe_states(&quick_cfg(), "noise", &s_tr, &noise_tr, &s_te, &noise_te, ds, dy).unwrap();
+    assert!(r.mse.iter().all(|&m| m > 0.8), "noise targets: test MSE {:?}", r.mse);
+    assert!(r.gtc.iter().all(|&g| g < 0.2), "noise GTC {:?}", r.gtc);
+}
+
+#[test]
+fn gtc_and_knn_mse_match_hand_computed_values() {
+    // Learned states (2-D) and true states (1-D) of four samples.
+    let s = [0.0, 0.0, 1.0, 0.0, 0.0, 2.0, 3.0, 3.0];
+    let y = [0.0, 1.0, 4.0, 9.0];
+    // Pearson of y with s[:,0] = (0,1,0,3): cov..., computed by hand below.
+    let pearson = |a: &[f64], b: &[f64]| {
+        let n = a.len() as f64;
+        let (ma, mb) = (a.iter().sum::<f64>() / n, b.iter().sum::<f64>() / n);
+        let c: f64 = a.iter().zip(b).map(|(x, y)| (x - ma) * (y - mb)).sum();
+        c / (a.iter().map(|x| (x - ma).powi(2)).sum::<f64>() * b.iter().map(|x| (x - mb).powi(2)).sum::<f64>()).sqrt()
+    };
+    let want = pearson(&[0.0, 1.0, 0.0, 3.0], &y).abs().max(pearson(&[0.0, 0.0, 2.0, 3.0], &y).abs());
+    let got = probe::gtc(&s, 2, &y, 1);
+    assert!((got[0] - want).abs() < 1e-12, "{got:?} vs {want}");
+    // GTC of a perfectly anti-correlated dimension is 1.
+    assert!((probe::gtc(&[1.0, 2.0, 3.0], 1, &[-2.0, -4.0, -6.0], 1)[0] - 1.0).abs() < 1e-12);
+
+    // k = 1 nearest neighbours in s: 0 -> 1 (d 1), 1 -> 0 (d 1), 2 -> 0 (d 2), 3 -> 2 (d sqrt 10).
+    // Squared true-state distances: (0-1)^2, (1-0)^2, (4-0)^2, (9-4)^2 = 1, 1, 16, 25.
+    assert!((probe::knn_mse(&s, 2, &y, 1, 1) - (1.0 + 1.0 + 16.0 + 25.0) / 4.0).abs() < 1e-12);
+    // k = 2: 0 -> {1, 2}: 1 + 16; 1 -> {0, 2} (d 1, sqrt 5): 1 + 9; 2 -> {0, 1} (d 2, sqrt 5): 16 + 9;
+    // 3 -> {2, 1} (d sqrt 10, sqrt 13): 25 + 64.
+    let want = ((1.0 + 16.0) / 2.0 + (1.0 + 9.0) / 2.0 + (16.0 + 9.0) / 2.0 + (25.0 + 64.0) / 2.0) / 4.0;
+    assert!((probe::knn_mse(&s, 2, &y, 1, 2) - want).abs() < 1e-12);
+}
+
+#[test]
+fn encode_writes_one_row_per_frame_with_the_documented_columns() {
+    let tmp = tempfile::tempdir().unwrap();
+    let args = CollectArgs { episodes: 3, steps: 6, size: 16, seed: 2, ..CollectArgs::new(Task::Cartpole) };
+    let data = tmp.path().join("d");
+    collect::collect(&args, &data, &CollectOptions { workers: 1, shard: None, progress: false }).unwrap();
+    let episodes = pve::dataset::Dataset::open(&data).unwrap().read_all().unwrap();
+    let enc = Encoder::new(EncoderShape { image_size: 16, state_dim: 4 }, 1, DType::F32, &Device::Cpu).unwrap();
+    let e = encode::encode_episodes(&enc, 10.0, Task::Cartpole, &episodes).unwrap();
+    let path = tmp.path().join("t.parquet");
+    encode::write(&path, &e, &[]).unwrap();
+    let back = encode::read(&path).unwrap();
+    assert_eq!(back.len(), 18, "one row per frame");
+    assert_eq!(back.k, 4);
+    let names: Vec<&str> = back.columns.iter().map(|(n, _)| n.as_str()).collect();
+    assert_eq!(
+        names,
+        ["action_0", "x", "cos_theta", "sin_theta", "x_dot", "theta_dot", "qpos_0", "qpos_1", "qvel_0", "qvel_1"]
+    );
+    for i in 0..back.len() {
+        let first = back.step[i] == 0;
+        assert_eq!(back.v[i * 4].is_nan(), first, "velocity is null exactly at each episode's first step");
+        if !first {
+            let want = 10.0 * (back.p[i * 4] - back.p[(i - 1) * 4]);
+            assert!((back.v[i * 4] - want).abs() < 1e-5);
+        }
+        let ep = &episodes[back.episode[i] as usize];
+        let t = back.step[i] as usize;
+        assert_eq!(back.column("x").unwrap()[i], ep.target(t)[0]);
+        assert_eq!(back.column("qvel_1").unwrap()[i], ep.qvel(t)[1]);
+        assert_eq!(back.reward[i], ep.rewards[t]);
+    }
+    // Round trip (NaN != NaN, so velocities compare by bits).
+    assert_eq!(
+        (&back.episode, &back.step, &back.p, &back.reward, &back.columns),
+        (&e.episode, &e.step, &e.p, &e.reward, &e.columns)
+    );
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(bits(&back.v), bits(&e.v));
+}
