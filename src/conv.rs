@@ -3,9 +3,9 @@
 //!
 //! Forward is one GEMM over the whole batch: im2col (rows = output pixels, columns =
 //! (ky, kx, c_in)) times the weights reordered to (ky, kx, c_in) x c_out, then bias and ReLU
-//! in place. Backward masks the output gradient by ReLU, gets the weight gradient as one GEMM
-//! (cols^T dz, reusing the forward's im2col) and the input gradient as one GEMM plus col2im,
-//! skipped for the first layer (the image needs no gradient). Stock candle computes the same
+//! in place. Backward masks the output gradient by ReLU, gets the weight gradient as GEMMs
+//! (cols^T dz, with im2col recomputed per L2-sized chunk) and the input gradient as GEMMs plus
+//! col2im, skipped for the first layer (the image needs no gradient). Stock candle computes the same
 //! numbers through generic conv2d/conv_transpose2d kernels several times slower; the plain
 //! candle path stays in [`crate::encoder`] as the reference the tests compare against.
 

@@ -147,7 +147,8 @@ pub fn gtc(s: &[f64], ds: usize, y: &[f64], dy: usize) -> Vec<f64> {
 
 /// KNN-MSE: the mean, over samples, of the squared distance in true state `y` between a
 /// sample and each of its `k` nearest neighbours (Euclidean, in learned state `s`), the
-/// sample itself excluded.
+/// sample itself excluded. [`probe_states`] passes states and true states normalised with
+/// training-split statistics, so the alpha-scaled velocity dimensions do not dominate.
 pub fn knn_mse(s: &[f64], ds: usize, y: &[f64], dy: usize, k: usize) -> f64 {
     let n = s.len() / ds;
     let k = k.min(n.saturating_sub(1));
@@ -218,7 +219,7 @@ pub fn probe_states(
         encoder: name.into(),
         mse: mse(&pred, &yn_te, dy),
         gtc: gtc(s_te, ds, y_te, dy),
-        knn_mse: knn_mse(s_te, ds, &yn_te, dy, cfg.knn_k),
+        knn_mse: knn_mse(&xn_te, ds, &yn_te, dy, cfg.knn_k),
     })
 }
 

@@ -244,6 +244,10 @@ impl Runner {
         // An interrupted training resumes from its last checkpoint when the config is the same.
         let resumed = stage == Stage::Train && self.adopt_checkpoint(&tmp)?;
         self.clean_leftovers(stage, &tmp)?;
+        if !resumed && tmp.exists() {
+            // A leftover of an earlier process that happened to have our pid.
+            std::fs::remove_dir_all(&tmp)?;
+        }
         let progress = !opts.quiet && std::io::IsTerminal::is_terminal(&std::io::stderr());
         let summary = match self.pipeline.config(stage) {
             StageConfig::Collect(args) => {
@@ -331,7 +335,9 @@ impl Runner {
         for entry in std::fs::read_dir(&self.dir)? {
             let path = entry?.path();
             let name = path.file_name().unwrap_or_default().to_string_lossy().into_owned();
-            if name.starts_with(".tmp-train-") && train::checkpoint_matches(&path.join(train::CHECKPOINT), &cfg) {
+            if name.starts_with(".tmp-train-")
+                && train::checkpoint_matches(&path.join(train::CHECKPOINT), &cfg, &self.output_dir(Stage::CollectTrain))
+            {
                 std::fs::rename(&path, tmp)?;
                 return Ok(true);
             }

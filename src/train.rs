@@ -86,7 +86,8 @@ pub struct TrainConfig {
     pub eval_every: usize,
     pub log_every: usize,
     pub checkpoint_every: usize,
-    /// auto weights: step size of the log-space moving average towards the balancing weights.
+    /// auto weights: step size of the log-space moving average towards the balancing weights
+    /// once alpha has reached its final value (during the ramp the weights track exactly).
     pub auto_rate: f64,
     pub phase1: Convergence,
     pub phase2: Convergence,
@@ -138,7 +139,17 @@ impl TrainConfig {
         ensure!(self.sequence_length >= 3, "train.sequence_length must be at least 3 (accelerations need 3 steps)");
         ensure!(self.learning_rate > 0.0 && self.learning_rate.is_finite(), "train.learning_rate must be positive");
         ensure!(self.alpha >= 0.0 && self.alpha.is_finite(), "train.alpha must be >= 0");
-        ensure!(self.noise_std >= 0.0, "train.noise_std must be >= 0");
+        ensure!(
+            self.noise_std > 0.0 && self.noise_std.is_finite(),
+            "train.noise_std must be > 0 (norms at exactly zero have no gradient)"
+        );
+        ensure!(self.validation_batches >= 1, "train.validation_batches must be at least 1");
+        ensure!(
+            self.phase2.max_steps > self.ramp_steps,
+            "train.phase2.max_steps ({}) must exceed train.ramp_steps ({}) so alpha reaches its final value",
+            self.phase2.max_steps,
+            self.ramp_steps
+        );
         ensure!((0.0..1.0).contains(&self.validation_fraction), "train.validation_fraction must be in [0, 1)");
         ensure!(
             self.log_every >= 1 && self.eval_every >= 1 && self.checkpoint_every >= 1,
@@ -155,13 +166,12 @@ impl TrainConfig {
             for (p, v) in w {
                 ensure!(*v >= 0.0 && v.is_finite(), "train.weights.{} = {v}: weights must be >= 0", p.name());
             }
-            let control = w.get(&Prior::Controllability).copied().unwrap_or(0.0);
-            ensure!(
-                control == 0.0 || task.action_dim() <= self.state_dim,
-                "controllability pairs action dimension i with state dimension i: needs state_dim >= {}",
-                task.action_dim()
-            );
         }
+        ensure!(
+            !self.active(task).contains(&Prior::Controllability) || task.action_dim() <= self.state_dim,
+            "controllability pairs action dimension i with state dimension i: needs state_dim >= {}",
+            task.action_dim()
+        );
         Ok(())
     }
 
@@ -336,11 +346,13 @@ impl Adam {
         self.t += 1;
         let (c1, c2) = (1.0 - Self::B1.powi(self.t as i32), 1.0 - Self::B2.powi(self.t as i32));
         for (i, (_, var)) in params.iter().enumerate() {
-            let Some(g) = grads.get(var) else { continue };
-            self.m[i] = ((&self.m[i] * Self::B1)? + (g * (1.0 - Self::B1))?)?;
-            self.v[i] = ((&self.v[i] * Self::B2)? + (g.sqr()? * (1.0 - Self::B2))?)?;
+            // Gradients can carry an op history (they are built from the variables); detached,
+            // the moments do not chain every step's graph into the next one.
+            let Some(g) = grads.get(var).map(|g| g.detach()) else { continue };
+            self.m[i] = ((&self.m[i] * Self::B1)? + (&g * (1.0 - Self::B1))?)?.detach();
+            self.v[i] = ((&self.v[i] * Self::B2)? + (g.sqr()? * (1.0 - Self::B2))?)?.detach();
             let update = ((&self.m[i] / c1)? / ((&self.v[i] / c2)?.sqrt()? + Self::EPS)?)?;
-            var.set(&(var.as_tensor() - (update * self.lr)?)?)?;
+            var.set(&(var.as_tensor().detach() - (update * self.lr)?)?)?;
         }
         Ok(())
     }
@@ -484,8 +496,11 @@ impl Trainer {
                 continue;
             }
             let target = (reference / g).clamp(1e-6, 1e6);
+            // While alpha ramps, velocity gradients grow like alpha or alpha^2 and a moving
+            // average would lag far behind: track the balance exactly until the ramp ends.
+            let rate = if self.alpha() < self.cfg.alpha { 1.0 } else { self.cfg.auto_rate };
             let w = self.progress.weights.entry(p).or_insert(target);
-            *w = (w.ln() * (1.0 - self.cfg.auto_rate) + target.ln() * self.cfg.auto_rate).exp();
+            *w = (w.ln() * (1.0 - rate) + target.ln() * rate).exp();
         }
     }
 
@@ -650,12 +665,14 @@ pub struct TrainRecord {
     pub task: Task,
     pub image_size: usize,
     pub data_collect: serde_json::Value,
+    /// Hash of the training code (build.rs): a checkpoint from other code is not resumed.
+    pub code: String,
     pub config: TrainConfig,
     pub versions: BTreeMap<String, String>,
 }
 
 impl Trainer {
-    fn record(&self, data_dir: &Path) -> Result<TrainRecord> {
+    pub fn record(&self, data_dir: &Path) -> Result<TrainRecord> {
         let collect = crate::dataset::read_dataset_info(data_dir)
             .map(|i| serde_json::to_value(i.collect))
             .unwrap_or(Ok(serde_json::Value::Null))?;
@@ -664,6 +681,7 @@ impl Trainer {
             task: self.task,
             image_size: self.enc.shape.image_size,
             data_collect: collect,
+            code: crate::code_hash::TRAIN.into(),
             config: self.cfg.clone(),
             versions: crate::versions(),
         })
@@ -708,8 +726,10 @@ impl Trainer {
         ensure!(
             serde_json::to_value(&saved.config)? == serde_json::to_value(&record.config)?
                 && saved.image_size == record.image_size
-                && saved.task == record.task,
-            "checkpoint {} was written with another configuration: remove it or train without --resume",
+                && saved.task == record.task
+                && saved.data_collect == record.data_collect
+                && saved.code == record.code,
+            "checkpoint {} was written with another configuration, dataset or code: remove it or train without --resume",
             path.display()
         );
         let tensors = candle_core::safetensors::load_buffer(&bytes, &self.device).with_context(ctx)?;
@@ -725,13 +745,17 @@ impl Trainer {
     }
 }
 
-/// Whether `path` is a readable checkpoint written with `cfg` (used to resume pipelines).
-pub fn checkpoint_matches(path: &Path, cfg: &TrainConfig) -> bool {
+/// Whether `path` is a readable checkpoint written with `cfg`, on the dataset in `data_dir`,
+/// by this training code (used to resume interrupted pipeline runs).
+pub fn checkpoint_matches(path: &Path, cfg: &TrainConfig, data_dir: &Path) -> bool {
     let read = || -> Option<bool> {
         let bytes = std::fs::read(path).ok()?;
         let (_, st) = safetensors::SafeTensors::read_metadata(&bytes).ok()?;
         let saved: TrainRecord = serde_json::from_str(st.metadata().as_ref()?.get("record")?).ok()?;
-        Some(serde_json::to_value(&saved.config).ok()? == serde_json::to_value(cfg.clone().resolve(saved.task)).ok()?)
+        let data = serde_json::to_value(crate::dataset::read_dataset_info(data_dir).ok()?.collect).ok()?;
+        let same_cfg =
+            serde_json::to_value(&saved.config).ok()? == serde_json::to_value(cfg.clone().resolve(saved.task)).ok()?;
+        Some(same_cfg && saved.data_collect == data && saved.code == crate::code_hash::TRAIN)
     };
     read().unwrap_or(false)
 }

@@ -264,14 +264,7 @@ fn an_interrupted_training_resumes_from_its_checkpoint() {
     let tmp = e.dir().join(".tmp-train-4242");
     std::fs::create_dir_all(&tmp).unwrap();
     let mut t = pve::train::Trainer::new(p.train.clone(), p.collect_train.task, 16, candle_core::Device::Cpu).unwrap();
-    let record = pve::train::TrainRecord {
-        format: "pve-train/1".into(),
-        task: t.task,
-        image_size: 16,
-        data_collect: serde_json::Value::Null,
-        config: t.cfg.clone(),
-        versions: pve::versions(),
-    };
+    let record = t.record(&e.dir().join("collect_train")).unwrap();
     let ckpt = tmp.join(pve::train::CHECKPOINT);
     let _ = t.run(
         &data,

@@ -269,3 +269,21 @@ fn training_on_a_circling_dot_learns_its_position() {
     }
     assert_eq!(rows.iter().filter(|r| r.val_total.is_some()).count(), 210 / 20);
 }
+
+#[test]
+fn settings_that_cannot_train_are_rejected() {
+    let base = TrainConfig::default();
+    let err = |c: TrainConfig, task: Task| c.resolve(task).validate(task).unwrap_err().to_string();
+    assert!(err(TrainConfig { noise_std: 0.0, ..base.clone() }, Task::Pendulum).contains("noise_std must be > 0"));
+    assert!(err(TrainConfig { validation_batches: 0, ..base.clone() }, Task::Pendulum).contains("validation_batches"));
+    let short = TrainConfig {
+        ramp_steps: 100,
+        phase2: Convergence { min_steps: 10, max_steps: 100, ..Default::default() },
+        ..base.clone()
+    };
+    assert!(err(short, Task::Pendulum).contains("must exceed train.ramp_steps"));
+    // Ball in cup uses controllability (2 action dims) also under auto weights.
+    let auto = TrainConfig { state_dim: 1, weights: pve::train::Weights::Auto, ..base.clone() };
+    assert!(err(auto, Task::BallInCup).contains("needs state_dim >= 2"));
+    assert!(TrainConfig { state_dim: 1, ..base }.resolve(Task::Pendulum).validate(Task::Pendulum).is_ok());
+}

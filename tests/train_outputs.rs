@@ -159,6 +159,7 @@ fn record(t: &Trainer) -> train::TrainRecord {
         task: t.task,
         image_size: t.enc.shape.image_size,
         data_collect: serde_json::Value::Null,
+        code: pve::code_hash::TRAIN.into(),
         config: t.cfg.clone(),
         versions: pve::versions(),
     }
