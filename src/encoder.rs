@@ -102,10 +102,14 @@ impl Encoder {
         let fast = !self.reference && images.device().is_cpu() && images.dtype() == DType::F32;
         let mut x = images.clone();
         if fast {
-            for layer in 0..3 {
-                let (w, b) = (self.param(2 * layer), self.param(2 * layer + 1));
-                x = crate::conv::conv_relu(&x, w, b, STRIDE, PADDING, layer > 0)?;
+            let conv: Vec<Tensor> = (0..6).map(|i| self.param(i).flatten_all()).collect::<candle_core::Result<_>>()?;
+            let mut layers = Vec::new();
+            let mut cin = 3;
+            for c in CONV_CHANNELS {
+                layers.push((cin, c));
+                cin = c;
             }
+            x = crate::conv::conv_stack(&x, &Tensor::cat(&conv, 0)?, &layers, KERNEL, STRIDE, PADDING)?;
             // NHWC -> NCHW so the features flatten in PyTorch's (C, H, W) order.
             x = x.permute((0, 3, 1, 2))?;
         } else {

@@ -248,7 +248,10 @@ fn shipped_pipelines_parse() {
         names.push(p.experiment);
     }
     names.sort();
-    assert_eq!(names, ["ball-in-cup", "cartpole-moving", "cartpole-static", "pendulum", "pendulum-auto", "quick", "smoke"]);
+    assert_eq!(
+        names,
+        ["ball-in-cup", "cartpole-moving", "cartpole-static", "pendulum", "pendulum-auto", "quick", "smoke"]
+    );
 }
 
 #[test]
