@@ -86,9 +86,9 @@ pub struct TrainConfig {
     pub eval_every: usize,
     pub log_every: usize,
     pub checkpoint_every: usize,
-    /// auto weights: step size of the log-space moving average towards the balancing weights
-    /// once alpha has reached its final value (during the ramp the weights track exactly).
-    pub auto_rate: f64,
+    /// auto weights: gradient-norm measurements (one per step) averaged into each weight
+    /// before it is held fixed.
+    pub auto_calibration: usize,
     pub phase1: Convergence,
     pub phase2: Convergence,
 }
@@ -112,7 +112,7 @@ impl Default for TrainConfig {
             eval_every: 100,
             log_every: 10,
             checkpoint_every: 500,
-            auto_rate: 0.1,
+            auto_calibration: 20,
             phase1: Convergence { min_steps: 1000, ..Convergence::default() },
             phase2: Convergence::default(),
         }
@@ -437,6 +437,9 @@ pub struct Progress {
     pub best_val: Option<f64>,
     pub evals_since_best: usize,
     pub weights: BTreeMap<Prior, f64>,
+    /// auto weights: per prior, the sum of ln(balancing weight) and the number of measurements
+    /// so far; a prior whose count reached `auto_calibration` keeps its weight.
+    pub calibration: BTreeMap<Prior, (f64, usize)>,
     pub wall_s: f64,
     pub done: bool,
     pub log: Vec<LogRow>,
@@ -470,6 +473,7 @@ impl Trainer {
             best_val: None,
             evals_since_best: 0,
             weights,
+            calibration: BTreeMap::new(),
             wall_s: 0.0,
             done: false,
             log: Vec::new(),
@@ -486,22 +490,42 @@ impl Trainer {
         self.cfg.alpha * (into / self.cfg.ramp_steps.max(1) as f64).min(1.0)
     }
 
-    /// Auto weights: each prior's weight moves (in log space, at `auto_rate`) towards the value
-    /// that makes its weighted gradient norm equal to the variation prior's, the heuristic the
-    /// paper applied by hand.
+    /// Auto weights, the paper's hand-tuning heuristic automated: a prior's weight is set so
+    /// that its weighted gradient norm in the encoder parameters equals the variation prior's
+    /// (weight 1), averaged (geometrically) over its first `auto_calibration` measurements and
+    /// then held. Weights that kept adapting would have no fixed point: balancing magnitudes
+    /// alone lets the state scale drift (with slowness, towards collapse). While alpha ramps,
+    /// the velocity priors' gradients grow like alpha or alpha^2, so their weights follow the
+    /// balance exactly and their calibration starts once alpha has reached its final value.
     fn auto_weights(&mut self, norms: &BTreeMap<Prior, f64>) {
         let Some(&reference) = norms.get(&Prior::Variation) else { return };
+        let ramping = self.alpha() < self.cfg.alpha;
         for (&p, &g) in norms {
             if p == Prior::Variation || g <= 0.0 || !g.is_finite() {
                 continue;
             }
             let target = (reference / g).clamp(1e-6, 1e6);
-            // While alpha ramps, velocity gradients grow like alpha or alpha^2 and a moving
-            // average would lag far behind: track the balance exactly until the ramp ends.
-            let rate = if self.alpha() < self.cfg.alpha { 1.0 } else { self.cfg.auto_rate };
-            let w = self.progress.weights.entry(p).or_insert(target);
-            *w = (w.ln() * (1.0 - rate) + target.ln() * rate).exp();
+            let (sum, n) = self.progress.calibration.entry(p).or_insert((0.0, 0));
+            if *n >= self.cfg.auto_calibration {
+                continue; // calibrated: held
+            }
+            if ramping && p.needs_velocity() {
+                self.progress.weights.insert(p, target);
+                continue;
+            }
+            *sum += target.ln();
+            *n += 1;
+            self.progress.weights.insert(p, (*sum / *n as f64).exp());
         }
+    }
+
+    /// Whether auto weights still need gradient-norm measurements at this step.
+    fn calibrating(&self, losses: &[(Prior, Tensor)]) -> bool {
+        self.cfg.weights == Weights::Auto
+            && losses.iter().any(|(p, _)| {
+                *p != Prior::Variation
+                    && self.progress.calibration.get(p).is_none_or(|c| c.1 < self.cfg.auto_calibration)
+            })
     }
 
     /// One step: losses, optional per-prior gradient norms, backward of the weighted sum, Adam.
@@ -520,9 +544,8 @@ impl Trainer {
             }
         }
         let auto = self.cfg.weights == Weights::Auto;
-        let unweighted = ls.iter().any(|(p, _)| !self.progress.weights.contains_key(p));
         let mut norms = BTreeMap::new();
-        if measure || (auto && unweighted) {
+        if measure || self.calibrating(&ls) {
             for (p, l) in &ls {
                 norms.insert(*p, grad_norm(&self.enc, &l.backward()?)?);
             }

@@ -166,24 +166,37 @@ fn record(t: &Trainer) -> train::TrainRecord {
 }
 
 #[test]
-fn auto_weights_balance_the_gradient_norms() {
+fn auto_weights_balance_the_gradient_norms_then_hold() {
     let tmp = tempfile::tempdir().unwrap();
     let data_dir = dataset(tmp.path(), 12);
-    let cfg = TrainConfig { weights: train::Weights::Auto, auto_rate: 1.0, ..tiny_config() };
+    let cfg = TrainConfig {
+        weights: train::Weights::Auto,
+        auto_calibration: 1,
+        log_every: 1,
+        phase2: Convergence { min_steps: 9, max_steps: 9, ..Default::default() },
+        ..tiny_config()
+    };
     let data = TrainData::load(&data_dir, &cfg).unwrap();
-    let mut t = Trainer::new(cfg, Task::Pendulum, 16, Device::Cpu).unwrap();
+    let mut t = Trainer::new(cfg.clone(), Task::Pendulum, 16, Device::Cpu).unwrap();
     let mut rows = Vec::new();
     t.run(&data, |r| rows.push(r.clone()), |_| Ok(())).unwrap();
-    // With rate 1 each measured step sets w_i = |grad variation| / |grad L_i| exactly.
-    let last = rows.iter().rev().find(|r| r.phase == 2 && r.grad_norm[2].is_some()).unwrap();
-    let g = |p: Prior| last.grad_norm[p as usize].unwrap();
-    for p in [Prior::Slowness, Prior::Inertia, Prior::InertiaAbs, Prior::Conservation] {
-        let weighted = t.progress.weights[&p] * g(p);
-        assert!(
-            (weighted / g(Prior::Variation) - 1.0).abs() < 1e-9,
-            "{p:?}: weighted grad {weighted} vs {}",
-            g(Prior::Variation)
-        );
+    let g = |r: &train::LogRow, p: Prior| r.grad_norm[p as usize].unwrap();
+    // Calibration of one measurement: at the first step each weight makes the prior's weighted
+    // gradient norm equal the variation prior's, and is then held.
+    let first = &rows[0];
+    assert!(
+        (first.weight[Prior::Slowness as usize] * g(first, Prior::Slowness) / g(first, Prior::Variation) - 1.0).abs()
+            < 1e-9
+    );
+    assert!(rows.iter().all(|r| r.weight[Prior::Slowness as usize] == first.weight[Prior::Slowness as usize]));
+    // Velocity priors: balanced exactly while alpha ramps, calibrated at full alpha, then held.
+    let full: Vec<_> = rows.iter().filter(|r| r.phase == 2 && r.alpha == cfg.alpha).collect();
+    assert!(full.len() >= 2, "{} rows at full alpha", full.len());
+    for p in [Prior::Inertia, Prior::InertiaAbs, Prior::Conservation] {
+        let w = full[0].weight[p as usize];
+        assert!((w * g(full[0], p) / g(full[0], Prior::Variation) - 1.0).abs() < 1e-9, "{p:?}");
+        assert!(full.iter().all(|r| r.weight[p as usize] == w), "{p:?} held after calibration");
+        assert_eq!(t.progress.weights[&p], w);
     }
     assert_eq!(t.progress.weights[&Prior::Variation], 1.0);
     assert!(!t.progress.weights.contains_key(&Prior::Controllability), "not a pendulum prior");
