@@ -20,14 +20,20 @@ say() { echo "[setup] $*" >&2; }
 
 need_apt() {
   local missing=()
+  # Debian's python3 has no venv/pip module until python3-venv is installed.
+  python3 -c "import ensurepip, venv" 2>/dev/null || missing+=(python3-venv)
   for p in $APT_PACKAGES; do
     dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
   done
   if [ ${#missing[@]} -gt 0 ]; then
     say "installing Debian packages for headless EGL rendering: ${missing[*]}"
-    local sudo=""; [ "$(id -u)" -eq 0 ] || sudo=sudo
-    $sudo apt-get update -qq
-    DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq "${missing[@]}" >/dev/null
+    local sudo=""
+    if [ "$(id -u)" -ne 0 ]; then
+      command -v sudo >/dev/null || { say "need root or sudo to install: ${missing[*]}"; exit 1; }
+      sudo=sudo
+    fi
+    $sudo env DEBIAN_FRONTEND=noninteractive apt-get update -qq
+    $sudo env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${missing[@]}" >/dev/null
   fi
 }
 
@@ -38,8 +44,9 @@ need_mujoco() {
     return
   fi
   say "fetching MuJoCo $MUJOCO_VERSION from the PyPI wheel"
+  need_venv
   local tmp; tmp=$(mktemp -d)
-  python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.11 \
+  "$ROOT/.venv/bin/python" -m pip download -q --disable-pip-version-check --no-deps --only-binary=:all: --python-version 3.11 \
     --implementation cp --platform manylinux_2_28_x86_64 -d "$tmp" "mujoco==$MUJOCO_VERSION"
   echo "$MUJOCO_WHEEL_SHA256  $tmp/$MUJOCO_WHEEL" | sha256sum -c --status \
     || { say "sha256 mismatch for $MUJOCO_WHEEL"; exit 1; }
@@ -56,10 +63,15 @@ PY
   rm -rf "$tmp"
 }
 
+need_venv() {
+  # A project-local virtualenv: pip for the MuJoCo download, the Python readers for tests.
+  [ -x "$ROOT/.venv/bin/python" ] || python3 -m venv "$ROOT/.venv"
+}
+
 need_python_readers() {
-  # A project-local virtualenv so the interop tests never touch the system Python.
+  # Into the project-local virtualenv, so the interop tests never touch the system Python.
+  need_venv
   local venv="$ROOT/.venv"
-  [ -x "$venv/bin/python" ] || python3 -m venv "$venv"
   local stamp="$venv/.pve-packages"
   if [ "$(cat "$stamp" 2>/dev/null)" != "$PY_TEST_PACKAGES" ]; then
     say "installing Python readers into .venv: $PY_TEST_PACKAGES"

@@ -72,6 +72,7 @@ pub fn train_bench(size: usize, steps: usize, batch_sequences: usize, alpha: f64
     use crate::train::{TrainConfig, Trainer, sample_batch};
     let mut cfg = TrainConfig::paper(Task::Pendulum);
     cfg.batch_sequences = batch_sequences;
+    cfg.alpha = alpha;
     let mut trainer = Trainer::new(cfg.clone(), Task::Pendulum, size, crate::train::default_device()?)?;
     // Phase 2 at full alpha exercises every prior; alpha = 0 is phase 1 (2 priors).
     if alpha > 0.0 {

@@ -1,7 +1,8 @@
-//! The encoder's convolution layer on the CPU, fast: conv k x k / stride s + bias + ReLU as
-//! one candle custom op in NHWC layout, with its own backward.
+//! The encoder's convolutions on the CPU, fast, as candle custom ops in NHWC layout with their
+//! own backward: [`conv_stack`] runs all three layers as one op (what the encoder uses: no
+//! autograd bookkeeping between layers, recycled buffers), [`conv_relu`] one layer.
 //!
-//! Forward is one GEMM over the whole batch: im2col (rows = output pixels, columns =
+//! A layer (conv k x k / stride s + bias + ReLU) is GEMMs over L2-sized chunks: im2col (rows = output pixels, columns =
 //! (ky, kx, c_in)) times the weights reordered to (ky, kx, c_in) x c_out, then bias and ReLU
 //! in place. Backward masks the output gradient by ReLU, gets the weight gradient as GEMMs
 //! (cols^T dz, with im2col recomputed per L2-sized chunk) and the input gradient as GEMMs plus

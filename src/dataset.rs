@@ -186,7 +186,8 @@ impl Dataset {
         names.into_iter().map(|n| self.dir.join(n)).collect()
     }
 
-    /// Streams the episodes file by file, checking each file against the manifest.
+    /// Streams the episodes file by file, checking each file's task, camera, size and steps
+    /// against `dataset.json`.
     pub fn episodes(&self) -> impl Iterator<Item = Result<Episode>> + '_ {
         self.files().into_iter().flat_map(move |path| match self.read_file(&path) {
             Ok((_, eps)) => eps.into_iter().map(Ok).collect::<Vec<_>>(),

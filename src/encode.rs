@@ -143,20 +143,27 @@ pub fn read(path: &Path) -> Result<Encoded> {
     let batch = arrow_select::concat::concat_batches(&batches.first().with_context(ctx)?.schema(), &batches)?;
     let schema = batch.schema();
     let col = |name: &str| batch.column_by_name(name).with_context(|| format!("{}: column '{name}' missing", ctx()));
+    fn typed<'a, T: arrow_array::types::ArrowPrimitiveType>(
+        a: &'a ArrayRef,
+        name: &str,
+    ) -> Result<&'a arrow_array::PrimitiveArray<T>> {
+        a.as_primitive_opt::<T>()
+            .with_context(|| format!("column '{name}' has type {}, expected {}", a.data_type(), T::DATA_TYPE))
+    }
     let k = schema.fields().iter().filter(|f| f.name().starts_with("p_")).count();
     let mut e = Encoded {
         k,
-        episode: col("episode")?.as_primitive::<UInt32Type>().values().to_vec(),
-        step: col("step")?.as_primitive::<UInt32Type>().values().to_vec(),
-        reward: col("reward")?.as_primitive::<Float64Type>().values().to_vec(),
+        episode: typed::<UInt32Type>(col("episode")?, "episode")?.values().to_vec(),
+        step: typed::<UInt32Type>(col("step")?, "step")?.values().to_vec(),
+        reward: typed::<Float64Type>(col("reward")?, "reward")?.values().to_vec(),
         ..Default::default()
     };
     let n = e.episode.len();
     e.p = vec![0.0; n * k];
     e.v = vec![0.0; n * k];
     for d in 0..k {
-        let p = col(&format!("p_{d}"))?.as_primitive::<Float32Type>();
-        let v = col(&format!("v_{d}"))?.as_primitive::<Float32Type>();
+        let p = typed::<Float32Type>(col(&format!("p_{d}"))?, "p")?;
+        let v = typed::<Float32Type>(col(&format!("v_{d}"))?, "v")?;
         for i in 0..n {
             e.p[i * k + d] = p.value(i);
             e.v[i * k + d] = if v.is_null(i) { f32::NAN } else { v.value(i) };
@@ -164,7 +171,7 @@ pub fn read(path: &Path) -> Result<Encoded> {
     }
     let fixed = 3 + 2 * k; // episode, step, p_*, v_*, reward
     for f in schema.fields().iter().skip(fixed) {
-        e.columns.push((f.name().clone(), col(f.name())?.as_primitive::<Float64Type>().values().to_vec()));
+        e.columns.push((f.name().clone(), typed::<Float64Type>(col(f.name())?, f.name())?.values().to_vec()));
     }
     Ok(e)
 }

@@ -214,7 +214,7 @@ enum BenchCmd {
         /// Sequences per mini-batch (of 10 steps each).
         #[arg(long, default_value_t = 32)]
         batch: usize,
-        /// Velocity scaling: 10 times all six priors' terms (phase 2), 0 only variation and slowness (phase 1).
+        /// Velocity scaling: > 0 runs phase 2 (the pendulum's five priors of Table 2), 0 phase 1 (variation and slowness).
         #[arg(long, default_value_t = 10.0)]
         alpha: f64,
     },
@@ -263,19 +263,17 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             );
         }
         Command::Train { data, out, config, seed, resume } => {
-            let mut cfg: pve::train::TrainConfig = match &config {
-                Some(path) => {
-                    let text = std::fs::read_to_string(path)
-                        .map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))?;
-                    toml::from_str(&text).map_err(|e| anyhow::anyhow!("in {}: {e}", path.display()))?
-                }
-                None => Default::default(),
-            };
+            let mut cfg: pve::train::TrainConfig = read_toml(config.as_deref())?;
             if let Some(s) = seed {
                 cfg.seed = s;
             }
             let progress = std::io::stderr().is_terminal();
-            let r = pve::train::train(&data, &out, &cfg, &pve::train::TrainOptions { resume, progress })?;
+            let r = pve::train::train(
+                &data,
+                &out,
+                &cfg,
+                &pve::train::TrainOptions { resume, progress, inputs: Default::default() },
+            )?;
             println!(
                 "train: {} steps ({} in phase 1) in {:.1} s, validation loss {:.4}; model in {}",
                 r.steps,
@@ -286,19 +284,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             );
         }
         Command::Encode { model, train, test, out } => {
-            let r = pve::encode::encode(&model, &train, &test, &out)?;
+            let r = into_new_dir(&out, |tmp| pve::encode::encode(&model, &train, &test, tmp))?;
             println!("encode: {} frames in {:.1} s into {}", r.frames, r.seconds, out.display());
         }
         Command::Probe { encoded, out, config } => {
-            let cfg: pve::probe::ProbeConfig = match &config {
-                Some(path) => {
-                    let text = std::fs::read_to_string(path)
-                        .map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))?;
-                    toml::from_str(&text).map_err(|e| anyhow::anyhow!("in {}: {e}", path.display()))?
-                }
-                None => Default::default(),
-            };
-            print!("{}", pve::probe::probe(&encoded, &out, &cfg)?.markdown);
+            let cfg: pve::probe::ProbeConfig = read_toml(config.as_deref())?;
+            let r = into_new_dir(&out, |tmp| pve::probe::probe(&encoded, tmp, &cfg))?;
+            print!("{}", r.markdown);
         }
         Command::Inspect { path, sheet, sheet_rows } => {
             print!("{}", pve::inspect::inspect(&path)?);
@@ -345,4 +337,23 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+/// Settings from a TOML file (defaults for every key it leaves out), or all defaults.
+fn read_toml<T: serde::de::DeserializeOwned + Default>(path: Option<&std::path::Path>) -> anyhow::Result<T> {
+    let Some(path) = path else { return Ok(T::default()) };
+    let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))?;
+    toml::from_str(&text).map_err(|e| anyhow::anyhow!("in {}: {e}", path.display()))
+}
+
+/// Builds an output directory under a temporary name and renames it to `out` when complete,
+/// so an interrupted command leaves nothing that looks finished. `out` must not exist yet.
+fn into_new_dir<R>(out: &std::path::Path, f: impl FnOnce(&std::path::Path) -> anyhow::Result<R>) -> anyhow::Result<R> {
+    anyhow::ensure!(!out.exists(), "output {} exists: remove it or choose another --out", out.display());
+    let tmp = pve::mcap_file::temp_path(out);
+    let r = f(&tmp).and_then(|r| std::fs::rename(&tmp, out).map(|()| r).map_err(Into::into));
+    if r.is_err() {
+        let _ = std::fs::remove_dir_all(&tmp);
+    }
+    r
 }

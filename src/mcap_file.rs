@@ -114,8 +114,11 @@ impl FileInfo {
 /// Where a file is written before it is complete: a hidden name in the same directory, so the
 /// final rename is atomic and an interrupted write never looks like an episode file.
 pub fn temp_path(path: &Path) -> PathBuf {
+    use std::hash::{BuildHasher, Hasher};
     let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    path.with_file_name(format!(".{name}.tmp-{}", std::process::id()))
+    // pid plus a random tag: shards on other hosts may write into the same shared directory.
+    let tag = std::collections::hash_map::RandomState::new().build_hasher().finish() as u32;
+    path.with_file_name(format!(".{name}.tmp-{}-{tag:08x}", std::process::id()))
 }
 
 /// Writes `episodes` (consecutive ids from `info.first_episode`) to `path`, atomically.
@@ -218,7 +221,7 @@ pub fn read(path: &Path) -> Result<(FileInfo, Vec<Episode>)> {
     read_bytes(&buf).with_context(|| format!("{}: not a valid pve episode file", path.display()))
 }
 
-/// Reads only the `pve` metadata record (cheap: uses the summary section).
+/// Reads only the `pve` metadata record (and checks the channels), without decoding messages.
 pub fn read_info(path: &Path) -> Result<FileInfo> {
     let buf = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
     info_of(&buf).with_context(|| format!("{}: not a valid pve episode file", path.display()))

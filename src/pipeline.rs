@@ -11,8 +11,7 @@ use crate::probe::ProbeConfig;
 use crate::task::Task;
 use crate::train::TrainConfig;
 
-/// The stages, in dependency order. Later stages (train, encode, probe, viz, nfq) join this
-/// graph as they are implemented.
+/// The stages, in dependency order. Viz and nfq join this graph as they are implemented.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
 pub enum Stage {
     CollectTrain,
@@ -64,6 +63,15 @@ impl Stage {
         match field {
             "episodes" | "seed" => format!("collect.{split}.{field}"),
             _ => format!("collect.{field}"),
+        }
+    }
+
+    /// Output files no dependant reads: left out of the fingerprint dependants record, so
+    /// a retraining that reproduces the model does not rerun what follows.
+    pub fn fingerprint_skips(self) -> &'static [&'static str] {
+        match self {
+            Stage::Train => &[crate::train::LOG],
+            _ => &[],
         }
     }
 
@@ -190,6 +198,7 @@ impl Pipeline {
         );
         let train = file.train.resolve(c.task);
         train.validate(c.task).context("invalid [train] settings")?;
+        file.probe.validate().context("invalid [probe] settings")?;
         Ok(Pipeline { experiment: name, collect_train, collect_test, train, probe: file.probe })
     }
 

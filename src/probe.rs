@@ -37,6 +37,16 @@ pub struct ProbeConfig {
     pub knn_k: usize,
 }
 
+impl ProbeConfig {
+    pub fn validate(&self) -> Result<()> {
+        ensure!(self.hidden >= 1 && self.layers >= 1, "probe.hidden and probe.layers must be at least 1");
+        ensure!(self.epochs >= 1 && self.batch_size >= 1, "probe.epochs and probe.batch_size must be at least 1");
+        ensure!(self.learning_rate > 0.0 && self.learning_rate.is_finite(), "probe.learning_rate must be positive");
+        ensure!(self.knn_k >= 1, "probe.knn_k must be at least 1");
+        Ok(())
+    }
+}
+
 impl Default for ProbeConfig {
     fn default() -> Self {
         ProbeConfig { seed: 0, hidden: 256, layers: 3, epochs: 200, batch_size: 256, learning_rate: 1e-3, knn_k: 5 }
@@ -269,7 +279,20 @@ pub struct ProbeReport {
 
 /// `pve probe`: reads `encode/` tables, writes `metrics.parquet` and `report.md` into `out`.
 pub fn probe(encode_dir: &Path, out: &Path, cfg: &ProbeConfig) -> Result<ProbeReport> {
+    cfg.validate()?;
     let meta = read_meta(&encode_dir.join("trained_train.parquet"))?;
+    // All four tables must come from one encode run (one model).
+    for name in encode::ENCODERS {
+        for split in encode::SPLITS {
+            let path = encode_dir.join(format!("{name}_{split}.parquet"));
+            let m = read_meta(&path)?;
+            ensure!(
+                m["model_sha256"] == meta["model_sha256"] && m["task"] == meta["task"],
+                "{} was encoded with another model than trained_train.parquet: rerun encode",
+                path.display()
+            );
+        }
+    }
     let task: Task = serde_json::from_value(meta["task"].clone()).context("encode metadata lacks the task")?;
     let camera = meta["camera"].as_str().unwrap_or_default().to_string();
     let targets: Vec<String> = task.target_names().iter().map(|s| s.to_string()).collect();

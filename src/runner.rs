@@ -180,8 +180,15 @@ impl Runner {
                 reports.push(report("not selected", String::new(), 0.0, String::new()));
                 continue;
             }
+            // With --only nothing upstream runs: its inputs must be up to date, staleness
+            // propagated from further up included (what `pve status` reports).
+            let status = if opts.only.is_some() { self.status() } else { Vec::new() };
             for input in stage.inputs() {
-                if !opts.dry_run && self.freshness(*input) != Freshness::UpToDate {
+                let fresh = match status.iter().find(|(s, _)| s == input) {
+                    Some((_, f)) => f.clone(),
+                    None => self.freshness(*input),
+                };
+                if (!opts.dry_run || opts.only.is_some()) && fresh != Freshness::UpToDate {
                     bail!(
                         "stage {} needs {}, which is not up to date: run it first (or drop --only)",
                         stage.name(),
@@ -242,7 +249,15 @@ impl Runner {
         }
         let tmp = self.dir.join(format!(".tmp-{}-{}", stage.name(), std::process::id()));
         // An interrupted training resumes from its last checkpoint when the config is the same.
-        let resumed = stage == Stage::Train && self.adopt_checkpoint(&tmp)?;
+        let inputs: BTreeMap<String, String> = stage
+            .inputs()
+            .iter()
+            .map(|s| Ok((s.name().to_string(), self.read_stamp(*s)?.context("input stamp vanished")?.fingerprint)))
+            .collect::<Result<_>>()?;
+        // An interrupted training resumes from its last checkpoint when config, code and
+        // inputs are the same (and the stage is not forced).
+        let forced = opts.force.contains(&stage);
+        let resumed = stage == Stage::Train && !forced && self.adopt_checkpoint(&tmp, &inputs)?;
         self.clean_leftovers(stage, &tmp)?;
         if !resumed && tmp.exists() {
             // A leftover of an earlier process that happened to have our pid.
@@ -283,7 +298,8 @@ impl Runner {
             }
             StageConfig::Train(cfg) => {
                 let data = self.output_dir(Stage::CollectTrain);
-                let r = train::train(&data, &tmp, &cfg, &train::TrainOptions { resume: resumed, progress })?;
+                let opts = train::TrainOptions { resume: resumed, progress, inputs: inputs.clone() };
+                let r = train::train(&data, &tmp, &cfg, &opts)?;
                 format!(
                     "{} steps ({} in phase 1), validation loss {:.4}, {:.0} s{}",
                     r.steps,
@@ -294,7 +310,7 @@ impl Runner {
                 )
             }
         };
-        let (files, fingerprint) = fingerprint(&tmp)?;
+        let (files, fingerprint) = fingerprint(&tmp, stage.fingerprint_skips())?;
         let out = self.output_dir(stage);
         if out.exists() {
             let old = self.dir.join(format!(".old-{}-{}", stage.name(), std::process::id()));
@@ -304,11 +320,6 @@ impl Runner {
         } else {
             std::fs::rename(&tmp, &out)?;
         }
-        let inputs = stage
-            .inputs()
-            .iter()
-            .map(|s| Ok((s.name().to_string(), self.read_stamp(*s)?.context("input stamp vanished")?.fingerprint)))
-            .collect::<Result<_>>()?;
         let stamp = Stamp {
             stage: stage.name().into(),
             config: serde_json::to_value(self.pipeline.config(stage))?,
@@ -330,13 +341,18 @@ impl Runner {
 
     /// Moves a leftover training directory whose checkpoint matches the current config to
     /// `tmp`; returns whether there is one to resume from.
-    fn adopt_checkpoint(&self, tmp: &Path) -> Result<bool> {
+    fn adopt_checkpoint(&self, tmp: &Path, inputs: &BTreeMap<String, String>) -> Result<bool> {
         let StageConfig::Train(cfg) = self.pipeline.config(Stage::Train) else { return Ok(false) };
         for entry in std::fs::read_dir(&self.dir)? {
             let path = entry?.path();
             let name = path.file_name().unwrap_or_default().to_string_lossy().into_owned();
             if name.starts_with(".tmp-train-")
-                && train::checkpoint_matches(&path.join(train::CHECKPOINT), &cfg, &self.output_dir(Stage::CollectTrain))
+                && train::checkpoint_matches(
+                    &path.join(train::CHECKPOINT),
+                    &cfg,
+                    &self.output_dir(Stage::CollectTrain),
+                    inputs,
+                )
             {
                 std::fs::rename(&path, tmp)?;
                 return Ok(true);
@@ -408,8 +424,9 @@ fn changed_keys(stage: Stage, old: &serde_json::Value, new: &serde_json::Value) 
     diffs.join(", ")
 }
 
-/// Every file under `dir` (relative path -> size) and a sha256 over paths and contents.
-pub fn fingerprint(dir: &Path) -> Result<(BTreeMap<String, u64>, String)> {
+/// Every file under `dir` (relative path -> size) and a sha256 over the paths and contents
+/// of those not in `skip` (files no dependant reads, like a log with wall times).
+pub fn fingerprint(dir: &Path, skip: &[&str]) -> Result<(BTreeMap<String, u64>, String)> {
     let mut files = BTreeMap::new();
     let mut stack = vec![dir.to_path_buf()];
     while let Some(d) = stack.pop() {
@@ -424,7 +441,7 @@ pub fn fingerprint(dir: &Path) -> Result<(BTreeMap<String, u64>, String)> {
         }
     }
     let mut h = Sha256::new();
-    for rel in files.keys() {
+    for rel in files.keys().filter(|f| !skip.contains(&f.as_str())) {
         h.update(rel.as_bytes());
         h.update([0]);
         let mut f = File::open(dir.join(rel))?;

@@ -144,6 +144,7 @@ impl TrainConfig {
             "train.noise_std must be > 0 (norms at exactly zero have no gradient)"
         );
         ensure!(self.validation_batches >= 1, "train.validation_batches must be at least 1");
+        ensure!(self.auto_calibration >= 1, "train.auto_calibration must be at least 1");
         ensure!(
             self.phase2.max_steps > self.ramp_steps,
             "train.phase2.max_steps ({}) must exceed train.ramp_steps ({}) so alpha reaches its final value",
@@ -610,7 +611,7 @@ impl Trainer {
                 p.evals_since_best += 1;
             }
         }
-        let plateau = into >= c.min_steps as u64 && into > ramp && p.evals_since_best >= c.patience;
+        let plateau = into >= ramp + c.min_steps as u64 && into > ramp && p.evals_since_best >= c.patience;
         if plateau || into >= c.max_steps as u64 {
             if p.phase == 1 {
                 p.phase = 2;
@@ -690,6 +691,8 @@ pub struct TrainRecord {
     pub data_collect: serde_json::Value,
     /// Hash of the training code (build.rs): a checkpoint from other code is not resumed.
     pub code: String,
+    /// Fingerprints of the pipeline stages trained on (empty outside a pipeline).
+    pub inputs: BTreeMap<String, String>,
     pub config: TrainConfig,
     pub versions: BTreeMap<String, String>,
 }
@@ -705,6 +708,7 @@ impl Trainer {
             image_size: self.enc.shape.image_size,
             data_collect: collect,
             code: crate::code_hash::TRAIN.into(),
+            inputs: BTreeMap::new(),
             config: self.cfg.clone(),
             versions: crate::versions(),
         })
@@ -751,7 +755,8 @@ impl Trainer {
                 && saved.image_size == record.image_size
                 && saved.task == record.task
                 && saved.data_collect == record.data_collect
-                && saved.code == record.code,
+                && saved.code == record.code
+                && saved.inputs == record.inputs,
             "checkpoint {} was written with another configuration, dataset or code: remove it or train without --resume",
             path.display()
         );
@@ -770,7 +775,7 @@ impl Trainer {
 
 /// Whether `path` is a readable checkpoint written with `cfg`, on the dataset in `data_dir`,
 /// by this training code (used to resume interrupted pipeline runs).
-pub fn checkpoint_matches(path: &Path, cfg: &TrainConfig, data_dir: &Path) -> bool {
+pub fn checkpoint_matches(path: &Path, cfg: &TrainConfig, data_dir: &Path, inputs: &BTreeMap<String, String>) -> bool {
     let read = || -> Option<bool> {
         let bytes = std::fs::read(path).ok()?;
         let (_, st) = safetensors::SafeTensors::read_metadata(&bytes).ok()?;
@@ -778,7 +783,7 @@ pub fn checkpoint_matches(path: &Path, cfg: &TrainConfig, data_dir: &Path) -> bo
         let data = serde_json::to_value(crate::dataset::read_dataset_info(data_dir).ok()?.collect).ok()?;
         let same_cfg =
             serde_json::to_value(&saved.config).ok()? == serde_json::to_value(cfg.clone().resolve(saved.task)).ok()?;
-        Some(same_cfg && saved.data_collect == data && saved.code == crate::code_hash::TRAIN)
+        Some(same_cfg && saved.data_collect == data && saved.code == crate::code_hash::TRAIN && &saved.inputs == inputs)
     };
     read().unwrap_or(false)
 }
@@ -786,6 +791,8 @@ pub fn checkpoint_matches(path: &Path, cfg: &TrainConfig, data_dir: &Path) -> bo
 pub struct TrainOptions {
     pub resume: bool,
     pub progress: bool,
+    /// Recorded in checkpoints so that only a run on the same inputs resumes from them.
+    pub inputs: BTreeMap<String, String>,
 }
 
 pub struct TrainReport {
@@ -797,14 +804,15 @@ pub struct TrainReport {
 
 /// `pve train`: data directory in, model directory out (model, config, log).
 pub fn train(data_dir: &Path, out: &Path, cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainReport> {
-    let info = crate::dataset::read_dataset_info(data_dir).or_else(|_| Dataset::open(data_dir).map(|d| d.info))?;
+    let info = Dataset::open(data_dir)?.info;
     let task = info.collect.task;
     let cfg = &cfg.clone().resolve(task);
     cfg.validate(task)?;
     prepare_out(out, opts.resume)?;
     let data = TrainData::load(data_dir, cfg)?;
     let mut trainer = Trainer::new(cfg.clone(), task, data.size, default_device()?)?;
-    let record = trainer.record(data_dir)?;
+    let mut record = trainer.record(data_dir)?;
+    record.inputs = opts.inputs.clone();
     let ckpt = out.join(CHECKPOINT);
     if opts.resume && ckpt.exists() {
         trainer.load_checkpoint(&ckpt, &record)?;

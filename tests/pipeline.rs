@@ -87,6 +87,10 @@ fn unchanged_pipeline_reruns_nothing_and_a_changed_key_reruns_its_stage() {
     // A training key: only train reruns; the collected episodes are reused.
     e.edit("ramp_steps = 5", "ramp_steps = 6");
     assert!(e.status()[2].1.contains("train.ramp_steps 5 -> 6"), "{:?}", e.status());
+    // --only refuses a stage whose inputs would rerun (staleness propagated from train).
+    let out = e.cmd("run", &["--only", "probe"]).output().unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("needs encode, which is not up to date"));
     assert_eq!(actions(&e.run(&[])), ["skipped", "skipped", "ran", "ran", "ran"]);
 
     // A shared collect key changes both splits and what is trained on them.
@@ -138,9 +142,9 @@ fn corrupt_stamp_deleted_or_altered_output_make_a_stage_stale() {
 
     std::fs::remove_dir_all(e.dir().join("train")).unwrap();
     assert!(e.status()[2].1.contains("is missing"));
-    // Retraining gives the same model (its log's wall times differ, so encode reruns), and
-    // encode then writes the same tables, so probe stays up to date.
-    assert_eq!(actions(&e.run(&[])), ["skipped", "skipped", "ran", "ran", "skipped"]);
+    // Retraining gives the same model (its fingerprint leaves out the log and its wall
+    // times), so encode and probe stay up to date.
+    assert_eq!(actions(&e.run(&[])), ["skipped", "skipped", "ran", "skipped", "skipped"]);
 }
 
 #[test]
@@ -267,7 +271,10 @@ fn an_interrupted_training_resumes_from_its_checkpoint() {
     let tmp = e.dir().join(".tmp-train-4242");
     std::fs::create_dir_all(&tmp).unwrap();
     let mut t = pve::train::Trainer::new(p.train.clone(), p.collect_train.task, 16, candle_core::Device::Cpu).unwrap();
-    let record = t.record(&e.dir().join("collect_train")).unwrap();
+    let mut record = t.record(&e.dir().join("collect_train")).unwrap();
+    let stamp: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(e.dir().join(".stamps/collect_train.json")).unwrap()).unwrap();
+    record.inputs.insert("collect_train".into(), stamp["fingerprint"].as_str().unwrap().into());
     let ckpt = tmp.join(pve::train::CHECKPOINT);
     let _ = t.run(
         &data,
