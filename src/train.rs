@@ -89,6 +89,8 @@ pub struct TrainConfig {
     /// auto weights: gradient-norm measurements (one per step) averaged into each weight
     /// before it is held fixed.
     pub auto_calibration: usize,
+    /// auto weights: phase-1 steps at unit weights before slowness is calibrated.
+    pub auto_warmup: usize,
     pub phase1: Convergence,
     pub phase2: Convergence,
 }
@@ -113,6 +115,7 @@ impl Default for TrainConfig {
             log_every: 10,
             checkpoint_every: 500,
             auto_calibration: 20,
+            auto_warmup: 500,
             phase1: Convergence { min_steps: 1000, ..Convergence::default() },
             phase2: Convergence::default(),
         }
@@ -493,13 +496,16 @@ impl Trainer {
 
     /// Auto weights, the paper's hand-tuning heuristic automated: a prior's weight is set so
     /// that its weighted gradient norm in the encoder parameters equals the variation prior's
-    /// (weight 1), averaged (geometrically) over its first `auto_calibration` measurements and
-    /// then held. Weights that kept adapting would have no fixed point: balancing magnitudes
-    /// alone lets the state scale drift (with slowness, towards collapse). While alpha ramps,
-    /// the velocity priors' gradients grow like alpha or alpha^2, so their weights follow the
-    /// balance exactly and their calibration starts once alpha has reached its final value.
+    /// (weight 1), averaged (geometrically) over `auto_calibration` measurements and then held.
+    /// Measured at the untrained network the balance is meaningless (its states are nearly
+    /// constant, so slowness has almost no gradient and got weights of ~300 that collapsed the
+    /// states), and weights that keep adapting have no fixed point (balancing magnitudes alone
+    /// lets the state scale drift). So every prior starts at weight 1 and is calibrated once
+    /// the states have formed: after `auto_warmup` steps of phase 1 for slowness, after the
+    /// alpha ramp for the velocity priors.
     fn auto_weights(&mut self, norms: &BTreeMap<Prior, f64>) {
         let Some(&reference) = norms.get(&Prior::Variation) else { return };
+        let warming = self.progress.phase == 1 && self.progress.step < self.cfg.auto_warmup as u64;
         let ramping = self.alpha() < self.cfg.alpha;
         for (&p, &g) in norms {
             if p == Prior::Variation || g <= 0.0 || !g.is_finite() {
@@ -510,8 +516,8 @@ impl Trainer {
             if *n >= self.cfg.auto_calibration {
                 continue; // calibrated: held
             }
-            if ramping && p.needs_velocity() {
-                self.progress.weights.insert(p, target);
+            if warming || (ramping && p.needs_velocity()) {
+                self.progress.weights.insert(p, 1.0);
                 continue;
             }
             *sum += target.ln();
@@ -522,9 +528,13 @@ impl Trainer {
 
     /// Whether auto weights still need gradient-norm measurements at this step.
     fn calibrating(&self, losses: &[(Prior, Tensor)]) -> bool {
+        let warming = self.progress.phase == 1 && self.progress.step < self.cfg.auto_warmup as u64;
         self.cfg.weights == Weights::Auto
             && losses.iter().any(|(p, _)| {
+                let waiting = warming || (p.needs_velocity() && self.alpha() < self.cfg.alpha);
+                let unset = !self.progress.weights.contains_key(p);
                 *p != Prior::Variation
+                    && (unset || !waiting)
                     && self.progress.calibration.get(p).is_none_or(|c| c.1 < self.cfg.auto_calibration)
             })
     }

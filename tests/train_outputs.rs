@@ -173,6 +173,7 @@ fn auto_weights_balance_the_gradient_norms_then_hold() {
     let cfg = TrainConfig {
         weights: train::Weights::Auto,
         auto_calibration: 1,
+        auto_warmup: 4,
         log_every: 1,
         phase2: Convergence { min_steps: 9, max_steps: 9, ..Default::default() },
         ..tiny_config()
@@ -182,15 +183,20 @@ fn auto_weights_balance_the_gradient_norms_then_hold() {
     let mut rows = Vec::new();
     t.run(&data, |r| rows.push(r.clone()), |_| Ok(())).unwrap();
     let g = |r: &train::LogRow, p: Prior| r.grad_norm[p as usize].unwrap();
-    // Calibration of one measurement: at the first step each weight makes the prior's weighted
-    // gradient norm equal the variation prior's, and is then held.
-    let first = &rows[0];
+    // Unit weights through the warm-up; one measurement then sets the weight that makes the
+    // prior's weighted gradient norm equal the variation prior's, and it is held.
+    assert!(rows[..4].iter().all(|r| r.weight[Prior::Slowness as usize] == 1.0));
+    let cal = &rows[4];
+    assert_eq!(cal.step, 4);
+    let w = cal.weight[Prior::Slowness as usize];
+    assert!((w * g(cal, Prior::Slowness) / g(cal, Prior::Variation) - 1.0).abs() < 1e-9);
+    assert!(rows[4..].iter().all(|r| r.weight[Prior::Slowness as usize] == w));
+    // Velocity priors: weight 1 while alpha ramps, calibrated at full alpha, then held.
     assert!(
-        (first.weight[Prior::Slowness as usize] * g(first, Prior::Slowness) / g(first, Prior::Variation) - 1.0).abs()
-            < 1e-9
+        rows.iter()
+            .filter(|r| r.phase == 2 && r.alpha > 0.0 && r.alpha < cfg.alpha)
+            .all(|r| r.weight[Prior::Inertia as usize] == 1.0)
     );
-    assert!(rows.iter().all(|r| r.weight[Prior::Slowness as usize] == first.weight[Prior::Slowness as usize]));
-    // Velocity priors: balanced exactly while alpha ramps, calibrated at full alpha, then held.
     let full: Vec<_> = rows.iter().filter(|r| r.phase == 2 && r.alpha == cfg.alpha).collect();
     assert!(full.len() >= 2, "{} rows at full alpha", full.len());
     for p in [Prior::Inertia, Prior::InertiaAbs, Prior::Conservation] {
