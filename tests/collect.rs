@@ -1,7 +1,11 @@
 //! Collect stage: rendering, determinism, sharding, round trip, re-simulation, Python interop,
 //! bad input. Sizes are tiny so the whole file runs in seconds.
 
-use std::path::{Path, PathBuf};
+mod common;
+
+use std::path::Path;
+
+use common::python;
 use std::process::Command;
 
 use pve::collect::{self, CollectArgs, CollectOptions, Shard};
@@ -170,15 +174,6 @@ fn rewards_and_targets_follow_the_task_definitions() {
     // ball_in_cup: qpos = cup x, cup z, ball x, ball z.
     assert_eq!(Task::BallInCup.reward(&[0.1, 0.1, 0.12, 0.12], &[0.0; 4]), 1.0);
     assert_eq!(Task::BallInCup.reward(&[0.1, 0.1, 0.1, -0.2], &[0.0; 4]), 0.0);
-}
-
-fn python() -> PathBuf {
-    if let Some(p) = std::env::var_os("PVE_PYTHON") {
-        return p.into();
-    }
-    let venv = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
-    assert!(venv.exists(), "no Python with the MCAP readers: run ./setup.sh test (or set PVE_PYTHON)");
-    venv
 }
 
 #[test]

@@ -1,6 +1,10 @@
 //! `pve train` on a real (tiny) collected dataset: outputs, Python interop, resume, bad input.
 
+mod common;
+
 use std::path::{Path, PathBuf};
+
+use common::python;
 use std::process::Command;
 
 use candle_core::Device;
@@ -37,15 +41,6 @@ fn write_config(dir: &Path, cfg: &TrainConfig) -> PathBuf {
     let path = dir.join("train.toml");
     std::fs::write(&path, toml::to_string(cfg).unwrap()).unwrap();
     path
-}
-
-fn python() -> PathBuf {
-    if let Some(p) = std::env::var_os("PVE_PYTHON") {
-        return p.into();
-    }
-    let venv = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
-    assert!(venv.exists(), "no Python with safetensors/polars: run ./setup.sh test (or set PVE_PYTHON)");
-    venv
 }
 
 #[test]
