@@ -142,6 +142,8 @@ pub fn collect(args: &CollectArgs, out: &Path, opts: &CollectOptions) -> Result<
     };
     let shard = opts.shard.unwrap_or(Shard { index: 0, count: 1 });
     prepare_out_dir(out, &info, opts.shard)?;
+    // The physics timestep recorded in every file's metadata (one model compile per collect).
+    let timestep = Simulator::headless(args.task)?.timestep();
 
     let files: Vec<u32> = shard.files(args.num_files()).collect();
     let work: Vec<u32> = files.iter().flat_map(|&f| args.file_episodes(f)).collect();
@@ -194,7 +196,7 @@ pub fn collect(args: &CollectArgs, out: &Path, opts: &CollectOptions) -> Result<
             if eps.len() == args.file_episodes(f).len() {
                 let mut eps = pending.remove(&f).unwrap();
                 eps.sort_by_key(|e| e.id);
-                let res = write_file(out, args, f, &eps, &info);
+                let res = write_file(out, args, f, &eps, &info, timestep);
                 if res.is_err() {
                     abort.store(true, Ordering::Relaxed);
                 }
@@ -238,7 +240,14 @@ pub fn collect(args: &CollectArgs, out: &Path, opts: &CollectOptions) -> Result<
     })
 }
 
-fn write_file(out: &Path, args: &CollectArgs, f: u32, eps: &[Episode], info: &DatasetInfo) -> Result<()> {
+fn write_file(
+    out: &Path,
+    args: &CollectArgs,
+    f: u32,
+    eps: &[Episode],
+    info: &DatasetInfo,
+    timestep: f64,
+) -> Result<()> {
     let range = args.file_episodes(f);
     let nq = eps.first().map_or(0, |e| e.nq);
     let nv = eps.first().map_or(0, |e| e.nv);
@@ -254,7 +263,7 @@ fn write_file(out: &Path, args: &CollectArgs, f: u32, eps: &[Episode], info: &Da
         episodes_in_file: range.len() as u32,
         nq,
         nv,
-        physics_timestep: Simulator::headless(args.task)?.timestep(),
+        physics_timestep: timestep,
         pve_version: info.pve_version.clone(),
         mujoco_version: info.mujoco_version.clone(),
     };
