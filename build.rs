@@ -49,12 +49,38 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let encode_files =
         ["src/encode.rs", "src/encoder.rs", "src/conv.rs", "src/dataset.rs", "src/mcap_file.rs", "Cargo.lock"];
     let probe_files = ["src/probe.rs", "src/encode.rs", "src/train.rs", "Cargo.lock"];
+    let nfq_files = [
+        "src/nfq.rs",
+        "src/control.rs",
+        "src/plot.rs",
+        "src/encode.rs",
+        "src/encoder.rs",
+        "src/conv.rs",
+        "src/sim.rs",
+        "src/task.rs",
+        "src/tasks/pendulum.xml",
+        "src/tasks/cartpole.xml",
+        "src/tasks/ball_in_cup.xml",
+        "Cargo.lock",
+    ];
+    let viz_files = [
+        "src/viz.rs",
+        "src/plot.rs",
+        "src/encode.rs",
+        "src/train.rs",
+        "src/control.rs",
+        "src/dataset.rs",
+        "src/mcap_file.rs",
+        "Cargo.lock",
+    ];
     let mut consts = String::new();
     for (name, files) in [
         ("COLLECT", &collect_files[..]),
         ("TRAIN", &train_files[..]),
         ("ENCODE", &encode_files[..]),
         ("PROBE", &probe_files[..]),
+        ("NFQ", &nfq_files[..]),
+        ("VIZ", &viz_files[..]),
     ] {
         let mut h = Sha256::new();
         for f in files {

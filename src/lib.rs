@@ -13,6 +13,7 @@ pub mod collect;
 mod crate_versions {
     include!(concat!(env!("OUT_DIR"), "/versions.rs"));
 }
+pub mod control;
 pub mod conv;
 pub mod dataset;
 pub mod encode;
@@ -20,7 +21,9 @@ pub mod encoder;
 pub mod episode;
 pub mod inspect;
 pub mod mcap_file;
+pub mod nfq;
 pub mod pipeline;
+pub mod plot;
 pub mod priors;
 pub mod probe;
 pub mod proto;
@@ -28,6 +31,7 @@ pub mod runner;
 pub mod sim;
 pub mod task;
 pub mod train;
+pub mod viz;
 
 /// pve, MuJoCo and key crate versions, recorded in every artifact's metadata.
 pub fn versions() -> std::collections::BTreeMap<String, String> {

@@ -65,6 +65,48 @@ enum Command {
         #[arg(long)]
         config: Option<PathBuf>,
     },
+    /// Control the task from learned states with NFQ: learning curves for the trained PVE, the untrained PVE and the true state.
+    Nfq {
+        /// A train output directory (with model.safetensors).
+        #[arg(long)]
+        model: PathBuf,
+        /// An encode output directory (its training-split tables standardise the states).
+        #[arg(long)]
+        encoded: PathBuf,
+        /// Output directory for curves.parquet, curves.png, summary.md, q_networks.safetensors.
+        #[arg(long)]
+        out: PathBuf,
+        /// A TOML file of NFQ settings (the keys of a pipeline's [nfq] section).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Worker threads, each with its own renderer (default: all cores).
+        #[arg(long)]
+        workers: Option<usize>,
+    },
+    /// Rerun recording (recording.rrd) and PNG figures of the learned states and the learning process.
+    Viz {
+        /// A train output directory (model.safetensors, log.parquet, snapshots.parquet).
+        #[arg(long)]
+        model: PathBuf,
+        /// An encode output directory.
+        #[arg(long)]
+        encoded: PathBuf,
+        /// The test-split dataset (camera images of the sequence).
+        #[arg(long)]
+        test: PathBuf,
+        /// An nfq output directory, to add its learning curves.
+        #[arg(long)]
+        nfq: Option<PathBuf>,
+        /// Output directory for recording.rrd, pca.json, positions.png, sequence.png, training.png.
+        #[arg(long)]
+        out: PathBuf,
+        /// The test episode (position in the split) shown as a sequence.
+        #[arg(long, default_value_t = 0)]
+        episode: usize,
+        /// Recording name (default: the output directory's name).
+        #[arg(long)]
+        name: Option<String>,
+    },
     /// Summarise a dataset directory or one episode .mcap file.
     Inspect {
         /// A dataset directory (with manifest.parquet) or an episodes-NNNNN.mcap file.
@@ -291,6 +333,34 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let cfg: pve::probe::ProbeConfig = read_toml(config.as_deref())?;
             let r = into_new_dir(&out, |tmp| pve::probe::probe(&encoded, tmp, &cfg))?;
             print!("{}", r.markdown);
+        }
+        Command::Nfq { model, encoded, out, config, workers } => {
+            let cfg: pve::nfq::NfqConfig = read_toml(config.as_deref())?;
+            let workers = workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+            let progress = std::io::stderr().is_terminal();
+            let r = into_new_dir(&out, |tmp| pve::control::nfq(&model, &encoded, tmp, &cfg, workers, progress))?;
+            print!("{}", r.markdown);
+        }
+        Command::Viz { model, encoded, test, nfq, out, episode, name } => {
+            let name =
+                name.unwrap_or_else(|| out.file_name().map_or("pve".into(), |n| n.to_string_lossy().into_owned()));
+            let inp = pve::viz::VizInputs {
+                experiment: &name,
+                train: &model,
+                encoded: &encoded,
+                test_data: &test,
+                nfq: nfq.as_deref(),
+                episode,
+            };
+            let r = into_new_dir(&out, |tmp| pve::viz::viz(&inp, tmp))?;
+            let ev: Vec<String> = r.explained.iter().map(|e| format!("{e:.3}")).collect();
+            println!(
+                "viz: {} points, {} training snapshots, PCA explained variance {}; open with: rerun {}",
+                r.points,
+                r.snapshots,
+                ev.join(" / "),
+                out.join(pve::viz::RECORDING).display()
+            );
         }
         Command::Inspect { path, sheet, sheet_rows } => {
             print!("{}", pve::inspect::inspect(&path)?);

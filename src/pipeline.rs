@@ -7,11 +7,12 @@ use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
 
 use crate::collect::CollectArgs;
+use crate::nfq::NfqConfig;
 use crate::probe::ProbeConfig;
 use crate::task::Task;
 use crate::train::TrainConfig;
 
-/// The stages, in dependency order. Viz and nfq join this graph as they are implemented.
+/// The stages, in dependency order.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
 pub enum Stage {
     CollectTrain,
@@ -19,10 +20,13 @@ pub enum Stage {
     Train,
     Encode,
     Probe,
+    Nfq,
+    Viz,
 }
 
 impl Stage {
-    pub const ALL: [Stage; 5] = [Stage::CollectTrain, Stage::CollectTest, Stage::Train, Stage::Encode, Stage::Probe];
+    pub const ALL: [Stage; 7] =
+        [Stage::CollectTrain, Stage::CollectTest, Stage::Train, Stage::Encode, Stage::Probe, Stage::Nfq, Stage::Viz];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -31,6 +35,8 @@ impl Stage {
             Stage::Train => "train",
             Stage::Encode => "encode",
             Stage::Probe => "probe",
+            Stage::Nfq => "nfq",
+            Stage::Viz => "viz",
         }
     }
 
@@ -48,6 +54,10 @@ impl Stage {
             Stage::Train => &[Stage::CollectTrain],
             Stage::Encode => &[Stage::Train, Stage::CollectTrain, Stage::CollectTest],
             Stage::Probe => &[Stage::Encode],
+            // The encode tables give the state statistics NFQ standardises its inputs with.
+            Stage::Nfq => &[Stage::Train, Stage::Encode],
+            // NFQ's curves join the recording, so viz comes last.
+            Stage::Viz => &[Stage::Train, Stage::CollectTest, Stage::Encode, Stage::Nfq],
         }
     }
 
@@ -59,6 +69,8 @@ impl Stage {
             Stage::Train => return format!("train.{field}"),
             Stage::Encode => return format!("encode.{field}"),
             Stage::Probe => return format!("probe.{field}"),
+            Stage::Nfq => return format!("nfq.{field}"),
+            Stage::Viz => return format!("viz.{field}"),
         };
         match field {
             "episodes" | "seed" => format!("collect.{split}.{field}"),
@@ -71,6 +83,8 @@ impl Stage {
     pub fn fingerprint_skips(self) -> &'static [&'static str] {
         match self {
             Stage::Train => &[crate::train::LOG],
+            // Curves and summary carry wall times; the Q-networks determine every return in them.
+            Stage::Nfq => &[crate::control::CURVES, crate::control::SUMMARY, crate::control::CURVES_PNG],
             _ => &[],
         }
     }
@@ -83,6 +97,8 @@ impl Stage {
             Stage::Train => crate::code_hash::TRAIN,
             Stage::Encode => crate::code_hash::ENCODE,
             Stage::Probe => crate::code_hash::PROBE,
+            Stage::Nfq => crate::code_hash::NFQ,
+            Stage::Viz => crate::code_hash::VIZ,
         }
     }
 }
@@ -97,6 +113,18 @@ struct PipelineFile {
     train: TrainConfig,
     #[serde(default)]
     probe: ProbeConfig,
+    #[serde(default)]
+    nfq: NfqConfig,
+    #[serde(default)]
+    viz: VizConfig,
+}
+
+/// The `[viz]` section.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct VizConfig {
+    /// The test episode (position in the split) shown as a sequence.
+    pub episode: usize,
 }
 
 #[derive(Debug, Deserialize)]
@@ -145,6 +173,8 @@ pub struct Pipeline {
     pub collect_test: CollectArgs,
     pub train: TrainConfig,
     pub probe: ProbeConfig,
+    pub nfq: NfqConfig,
+    pub viz: VizConfig,
 }
 
 /// The resolved configuration of one stage, as recorded in its stamp.
@@ -156,6 +186,8 @@ pub enum StageConfig {
     /// Encode has no settings of its own: it follows the model and the datasets.
     Encode {},
     Probe(ProbeConfig),
+    Nfq(NfqConfig),
+    Viz(VizConfig),
 }
 
 impl Pipeline {
@@ -199,7 +231,9 @@ impl Pipeline {
         let train = file.train.resolve(c.task);
         train.validate(c.task).context("invalid [train] settings")?;
         file.probe.validate().context("invalid [probe] settings")?;
-        Ok(Pipeline { experiment: name, collect_train, collect_test, train, probe: file.probe })
+        let nfq = file.nfq.resolve(c.task);
+        nfq.validate().context("invalid [nfq] settings")?;
+        Ok(Pipeline { experiment: name, collect_train, collect_test, train, probe: file.probe, nfq, viz: file.viz })
     }
 
     pub fn config(&self, stage: Stage) -> StageConfig {
@@ -209,6 +243,8 @@ impl Pipeline {
             Stage::Train => StageConfig::Train(self.train.clone()),
             Stage::Encode => StageConfig::Encode {},
             Stage::Probe => StageConfig::Probe(self.probe.clone()),
+            Stage::Nfq => StageConfig::Nfq(self.nfq.clone()),
+            Stage::Viz => StageConfig::Viz(self.viz.clone()),
         }
     }
 }

@@ -296,6 +296,40 @@ impl Runner {
                     mean("true_state")
                 )
             }
+            StageConfig::Nfq(cfg) => {
+                let workers = std::thread::available_parallelism().map_or(1, |n| n.get());
+                let r = crate::control::nfq(
+                    &self.output_dir(Stage::Train),
+                    &self.output_dir(Stage::Encode),
+                    &tmp,
+                    &cfg,
+                    workers,
+                    progress,
+                )?;
+                if !opts.quiet {
+                    println!("{}", r.markdown);
+                }
+                r.summary.iter().map(|s| format!("{} {:.1}", s.source, s.final_mean)).collect::<Vec<_>>().join(", ")
+                    + " (final greedy return)"
+            }
+            StageConfig::Viz(cfg) => {
+                let inp = crate::viz::VizInputs {
+                    experiment: &self.pipeline.experiment,
+                    train: &self.output_dir(Stage::Train),
+                    encoded: &self.output_dir(Stage::Encode),
+                    test_data: &self.output_dir(Stage::CollectTest),
+                    nfq: Some(&self.output_dir(Stage::Nfq)),
+                    episode: cfg.episode,
+                };
+                let r = crate::viz::viz(&inp, &tmp)?;
+                let ev: Vec<String> = r.explained.iter().map(|e| format!("{e:.2}")).collect();
+                format!(
+                    "{} points, {} training snapshots; PCA explained variance {}",
+                    r.points,
+                    r.snapshots,
+                    ev.join(" / ")
+                )
+            }
             StageConfig::Train(cfg) => {
                 let data = self.output_dir(Stage::CollectTrain);
                 let opts = train::TrainOptions { resume: resumed, progress, inputs: inputs.clone() };

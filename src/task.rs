@@ -127,6 +127,47 @@ impl Task {
         }
     }
 
+    /// The start of a control episode (NFQ): pendulum and pole hanging down at rest, cart
+    /// centred; cup centred with the ball hanging at rest on its string. Returns (qpos, qvel).
+    pub fn control_start(self) -> (Vec<f64>, Vec<f64>) {
+        match self {
+            Task::Pendulum => (vec![PI], vec![0.0]),
+            Task::Cartpole => (vec![0.0, PI], vec![0.0, 0.0]),
+            Task::BallInCup => (vec![0.0, 0.0, 0.0, ANCHOR_DZ - STRING_LENGTH], vec![0.0; 4]),
+        }
+    }
+
+    /// Control steps each NFQ action is held for (the paper: 4 for pendulum and cart-pole, 6
+    /// for ball-in-cup).
+    pub fn action_repeat(self) -> usize {
+        match self {
+            Task::Pendulum | Task::Cartpole => 4,
+            Task::BallInCup => 6,
+        }
+    }
+
+    /// Control steps of an NFQ episode: long enough to swing up and hold (pendulum 5 s,
+    /// cart-pole 10 s) or to catch (ball-in-cup 6 s).
+    pub fn control_horizon(self) -> usize {
+        match self {
+            Task::Pendulum => 100,
+            Task::Cartpole => 200,
+            Task::BallInCup => 120,
+        }
+    }
+
+    /// NFQ's discrete actions: every combination of {low, 0, high} over the action dimensions
+    /// (3 for pendulum and cart-pole, 9 for ball-in-cup), in lexicographic order.
+    pub fn discrete_actions(self) -> Vec<Vec<f64>> {
+        let (lo, hi) = self.action_bounds();
+        let mut out = vec![vec![]];
+        for _ in 0..self.action_dim() {
+            out =
+                out.into_iter().flat_map(|a: Vec<f64>| [lo, 0.0, hi].map(|v| [a.clone(), vec![v]].concat())).collect();
+        }
+        out
+    }
+
     /// A random start for data collection: positions and velocities drawn uniformly from the
     /// ranges documented in the README. Returns (qpos, qvel).
     pub fn random_start(self, rng: &mut impl Rng) -> (Vec<f64>, Vec<f64>) {

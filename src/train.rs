@@ -93,6 +93,10 @@ pub struct TrainConfig {
     pub auto_warmup: usize,
     pub phase1: Convergence,
     pub phase2: Convergence,
+    /// Learning-process snapshots: every `snapshot_every` steps (0 = never) the encoder
+    /// encodes the same `snapshot_frames` held-out frames (`snapshots.parquet`, replayed by viz).
+    pub snapshot_every: usize,
+    pub snapshot_frames: usize,
 }
 
 /// The paper's hyperparameters (batch 32 x 10, k = 5, alpha 10); step counts sized for
@@ -118,6 +122,8 @@ impl Default for TrainConfig {
             auto_warmup: 500,
             phase1: Convergence { min_steps: 1000, ..Convergence::default() },
             phase2: Convergence::default(),
+            snapshot_every: 100,
+            snapshot_frames: 200,
         }
     }
 }
@@ -447,6 +453,16 @@ pub struct Progress {
     pub wall_s: f64,
     pub done: bool,
     pub log: Vec<LogRow>,
+    pub snapshots: Vec<Snapshot>,
+}
+
+/// The position states of the snapshot frames after `step` training steps.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Snapshot {
+    pub step: u64,
+    pub alpha: f64,
+    /// snapshot_frames x k, row-major.
+    pub p: Vec<f32>,
 }
 
 pub struct Trainer {
@@ -481,6 +497,7 @@ impl Trainer {
             wall_s: 0.0,
             done: false,
             log: Vec::new(),
+            snapshots: Vec::new(),
         };
         Ok(Trainer { cfg, task, enc, adam, progress, device })
     }
@@ -650,6 +667,10 @@ impl Trainer {
             self.enc.shape.image_size
         );
         let start = Instant::now() - std::time::Duration::from_secs_f64(self.progress.wall_s);
+        let frames = snapshot_frames(data, self.cfg.snapshot_frames, &self.device)?;
+        if self.cfg.snapshot_every > 0 && self.progress.step == 0 && self.progress.snapshots.is_empty() {
+            self.snapshot(&frames)?;
+        }
         while !self.progress.done {
             let step = self.progress.step;
             let batch = sample_batch(&data.train, &self.cfg, TRAIN_STREAM, step, &self.device)?;
@@ -676,6 +697,10 @@ impl Trainer {
                 on_row(&row);
                 self.progress.log.push(row);
             }
+            let every = self.cfg.snapshot_every as u64;
+            if every > 0 && (self.progress.step % every == 0 || self.progress.done) {
+                self.snapshot(&frames)?;
+            }
             if self.progress.step % self.cfg.checkpoint_every as u64 == 0 && !self.progress.done {
                 checkpoint(self)?;
             }
@@ -684,12 +709,60 @@ impl Trainer {
     }
 }
 
+impl Trainer {
+    fn snapshot(&mut self, frames: &Option<Tensor>) -> Result<()> {
+        let Some(x) = frames else { return Ok(()) };
+        let p = self.enc.forward(x)?.detach().to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+        let alpha = self.alpha();
+        self.progress.snapshots.push(Snapshot { step: self.progress.step, alpha, p });
+        Ok(())
+    }
+}
+
+/// The fixed frames snapshots encode: the first `n` frames of the held-out episodes (of the
+/// training episodes when none are held out), in episode order.
+pub fn snapshot_episodes(data: &TrainData, n: usize) -> Vec<(&Episode, usize)> {
+    let eps = if data.validation.is_empty() { &data.train } else { &data.validation };
+    eps.iter().flat_map(|e| (0..e.steps).map(move |t| (e, t))).take(n).collect()
+}
+
+fn snapshot_frames(data: &TrainData, n: usize, device: &Device) -> Result<Option<Tensor>> {
+    let frames = snapshot_episodes(data, n);
+    if frames.is_empty() {
+        return Ok(None);
+    }
+    let px: Vec<f32> = frames.iter().flat_map(|(e, t)| e.image(*t).iter().map(|&v| v as f32 / 255.0)).collect();
+    Ok(Some(Tensor::from_vec(px, (frames.len(), data.size, data.size, 3), device)?))
+}
+
+/// Snapshots as Parquet: one row per (snapshot, frame): train_step, alpha, episode, step,
+/// reward, p_0..p_{k-1}.
+pub fn write_snapshots(path: &Path, data: &TrainData, cfg: &TrainConfig, snaps: &[Snapshot]) -> Result<()> {
+    use arrow_array::{ArrayRef, Float32Array, Float64Array, RecordBatch, UInt32Array, UInt64Array};
+    use std::sync::Arc;
+    let frames = snapshot_episodes(data, cfg.snapshot_frames);
+    let k = cfg.state_dim;
+    let rows = || snaps.iter().flat_map(|s| frames.iter().enumerate().map(move |(i, f)| (s, i, f)));
+    let mut cols: Vec<(String, ArrayRef)> = vec![
+        ("train_step".into(), Arc::new(UInt64Array::from_iter_values(rows().map(|(s, _, _)| s.step)))),
+        ("alpha".into(), Arc::new(Float64Array::from_iter_values(rows().map(|(s, _, _)| s.alpha)))),
+        ("episode".into(), Arc::new(UInt32Array::from_iter_values(rows().map(|(_, _, (e, _))| e.id)))),
+        ("step".into(), Arc::new(UInt32Array::from_iter_values(rows().map(|(_, _, (_, t))| *t as u32)))),
+        ("reward".into(), Arc::new(Float64Array::from_iter_values(rows().map(|(_, _, (e, t))| e.rewards[*t])))),
+    ];
+    for d in 0..k {
+        cols.push((format!("p_{d}"), Arc::new(Float32Array::from_iter_values(rows().map(|(s, i, _)| s.p[i * k + d])))));
+    }
+    crate::dataset::write_parquet(path, &RecordBatch::try_from_iter(cols)?, &[])
+}
+
 // ---------------------------------------------------------------------------------------
-// Outputs: model.safetensors, config.json, log.parquet, checkpoint.safetensors
+// Outputs: model.safetensors, config.json, log.parquet, snapshots.parquet, checkpoint.safetensors
 
 pub const MODEL: &str = "model.safetensors";
 pub const CONFIG: &str = "config.json";
 pub const LOG: &str = "log.parquet";
+pub const SNAPSHOTS: &str = "snapshots.parquet";
 pub const CHECKPOINT: &str = "checkpoint.safetensors";
 
 /// What `config.json` (and the model's metadata) records.
@@ -841,6 +914,9 @@ pub fn train(data_dir: &Path, out: &Path, cfg: &TrainConfig, opts: &TrainOptions
     bar.finish_and_clear();
 
     write_log(&out.join(LOG), &trainer.progress.log)?;
+    if cfg.snapshot_every > 0 {
+        write_snapshots(&out.join(SNAPSHOTS), &data, cfg, &trainer.progress.snapshots)?;
+    }
     let tmp = crate::mcap_file::temp_path(&out.join(CONFIG));
     std::fs::write(&tmp, serde_json::to_string_pretty(&record)? + "\n")?;
     std::fs::rename(&tmp, out.join(CONFIG))?;

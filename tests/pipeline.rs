@@ -67,10 +67,10 @@ fn actions(v: &[(String, String)]) -> Vec<&str> {
 #[test]
 fn unchanged_pipeline_reruns_nothing_and_a_changed_key_reruns_its_stage() {
     let e = Exp::new(&smoke_text());
-    assert_eq!(actions(&e.status()), ["missing", "missing", "missing", "missing", "missing"]);
-    assert_eq!(actions(&e.run(&[])), ["ran", "ran", "ran", "ran", "ran"]);
-    assert_eq!(actions(&e.run(&[])), ["skipped", "skipped", "skipped", "skipped", "skipped"]);
-    assert_eq!(actions(&e.status()), ["up-to-date", "up-to-date", "up-to-date", "up-to-date", "up-to-date"]);
+    assert_eq!(actions(&e.status()), ["missing"; 7]);
+    assert_eq!(actions(&e.run(&[])), ["ran"; 7]);
+    assert_eq!(actions(&e.run(&[])), ["skipped"; 7]);
+    assert_eq!(actions(&e.status()), ["up-to-date"; 7]);
     let train_manifest = std::fs::read(e.dir().join("collect_train/manifest.parquet")).unwrap();
 
     // A test-split key: only collect_test reruns, the training episodes are reused.
@@ -78,8 +78,11 @@ fn unchanged_pipeline_reruns_nothing_and_a_changed_key_reruns_its_stage() {
     let st = e.status();
     assert_eq!(st[0].1, "up-to-date");
     assert!(st[1].1.contains("collect.test.episodes 4 -> 5"), "{st:?}");
-    assert_eq!(actions(&e.run(&["--dry-run"])), ["skipped", "would run", "skipped", "would run", "would run"]);
-    assert_eq!(actions(&e.run(&[])), ["skipped", "ran", "skipped", "ran", "ran"]);
+    assert_eq!(
+        actions(&e.run(&["--dry-run"])),
+        ["skipped", "would run", "skipped", "would run", "would run", "would run", "would run"]
+    );
+    assert_eq!(actions(&e.run(&[])), ["skipped", "ran", "skipped", "ran", "ran", "ran", "ran"]);
     assert_eq!(std::fs::read(e.dir().join("collect_train/manifest.parquet")).unwrap(), train_manifest);
     let ds = pve::dataset::Dataset::open(&e.dir().join("collect_test")).unwrap();
     assert_eq!(ds.manifest.len(), 5);
@@ -91,32 +94,38 @@ fn unchanged_pipeline_reruns_nothing_and_a_changed_key_reruns_its_stage() {
     let out = e.cmd("run", &["--only", "probe"]).output().unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("needs encode, which is not up to date"));
-    assert_eq!(actions(&e.run(&[])), ["skipped", "skipped", "ran", "ran", "ran"]);
+    assert_eq!(actions(&e.run(&[])), ["skipped", "skipped", "ran", "ran", "ran", "ran", "ran"]);
 
     // A shared collect key changes both splits and what is trained on them.
     e.edit("size = 16", "size = 20");
     assert_eq!(e.status()[2].1, "stale (input collect_train will rerun)");
-    assert_eq!(actions(&e.run(&["--dry-run"])), ["would run", "would run", "would run", "would run", "would run"]);
-    assert_eq!(actions(&e.run(&[])), ["ran", "ran", "ran", "ran", "ran"]);
+    assert_eq!(actions(&e.run(&["--dry-run"])), ["would run"; 7]);
+    assert_eq!(actions(&e.run(&[])), ["ran"; 7]);
 
     // --force, --until and --only select stages. A forced rerun that reproduces the same
     // bytes does not make its dependants stale.
-    assert_eq!(actions(&e.run(&["--force", "collect_test"])), ["skipped", "ran", "skipped", "skipped", "skipped"]);
+    assert_eq!(
+        actions(&e.run(&["--force", "collect_test"])),
+        ["skipped", "ran", "skipped", "skipped", "skipped", "skipped", "skipped"]
+    );
     e.edit("episodes_per_file = 100", "episodes_per_file = 3");
     assert_eq!(
         actions(&e.run(&["--until", "collect_train"])),
-        ["ran", "not selected", "not selected", "not selected", "not selected"]
+        ["ran", "not selected", "not selected", "not selected", "not selected", "not selected", "not selected"]
     );
     assert_eq!(
         actions(&e.run(&["--only", "collect_test"])),
-        ["not selected", "ran", "not selected", "not selected", "not selected"]
+        ["not selected", "ran", "not selected", "not selected", "not selected", "not selected", "not selected"]
     );
     assert_eq!(
         actions(&e.run(&["--only", "train"])),
-        ["not selected", "not selected", "ran", "not selected", "not selected"]
+        ["not selected", "not selected", "ran", "not selected", "not selected", "not selected", "not selected"]
     );
     // Encode waited for its changed inputs; train's input came back identical.
-    assert_eq!(actions(&e.run(&["--force", "collect_train"])), ["ran", "skipped", "skipped", "ran", "ran"]);
+    assert_eq!(
+        actions(&e.run(&["--force", "collect_train"])),
+        ["ran", "skipped", "skipped", "ran", "ran", "ran", "ran"]
+    );
 }
 
 #[test]
@@ -127,24 +136,24 @@ fn corrupt_stamp_deleted_or_altered_output_make_a_stage_stale() {
     std::fs::write(&stamp, "{ not json").unwrap();
     assert!(e.status()[0].1.contains("stamp is corrupt"));
     // Collect reruns and writes the same bytes, so train stays up to date.
-    assert_eq!(actions(&e.run(&[])), ["ran", "skipped", "skipped", "skipped", "skipped"]);
+    assert_eq!(actions(&e.run(&[])), ["ran", "skipped", "skipped", "skipped", "skipped", "skipped", "skipped"]);
 
     std::fs::remove_file(e.dir().join("collect_test/episodes-00000.mcap")).unwrap();
     assert!(e.status()[1].1.contains("output episodes-00000.mcap is missing"), "{:?}", e.status());
-    assert_eq!(actions(&e.run(&[])), ["skipped", "ran", "skipped", "skipped", "skipped"]);
+    assert_eq!(actions(&e.run(&[])), ["skipped", "ran", "skipped", "skipped", "skipped", "skipped", "skipped"]);
 
     let f = e.dir().join("collect_test/manifest.parquet");
     let mut bytes = std::fs::read(&f).unwrap();
     bytes.push(0);
     std::fs::write(&f, bytes).unwrap();
     assert!(e.status()[1].1.contains("output manifest.parquet changed"));
-    assert_eq!(actions(&e.run(&[])), ["skipped", "ran", "skipped", "skipped", "skipped"]);
+    assert_eq!(actions(&e.run(&[])), ["skipped", "ran", "skipped", "skipped", "skipped", "skipped", "skipped"]);
 
     std::fs::remove_dir_all(e.dir().join("train")).unwrap();
     assert!(e.status()[2].1.contains("is missing"));
     // Retraining gives the same model (its fingerprint leaves out the log and its wall
     // times), so encode and probe stay up to date.
-    assert_eq!(actions(&e.run(&[])), ["skipped", "skipped", "ran", "skipped", "skipped"]);
+    assert_eq!(actions(&e.run(&[])), ["skipped", "skipped", "ran", "skipped", "skipped", "skipped", "skipped"]);
 }
 
 #[test]
@@ -174,7 +183,7 @@ fn a_stage_killed_mid_way_is_rerun_and_leaves_nothing_that_looks_finished() {
     assert!(!e.dir().join("collect_train").exists(), "an interrupted stage must not leave its output in place");
     assert!(!e.dir().join(".stamps/collect_train.json").exists());
     assert_eq!(e.status()[0].1, "missing");
-    assert_eq!(actions(&e.run(&[])), ["ran", "ran", "ran", "ran", "ran"]);
+    assert_eq!(actions(&e.run(&[])), ["ran"; 7]);
     let leftovers: Vec<_> = std::fs::read_dir(e.dir())
         .unwrap()
         .flatten()
@@ -187,7 +196,7 @@ fn a_stage_killed_mid_way_is_rerun_and_leaves_nothing_that_looks_finished() {
     // Output renamed into place but the stamp never written (killed in between): stale.
     std::fs::remove_file(e.dir().join(".stamps/collect_test.json")).unwrap();
     assert!(e.status()[1].1.contains("no stamp"));
-    assert_eq!(actions(&e.run(&[])), ["skipped", "ran", "skipped", "skipped", "skipped"]);
+    assert_eq!(actions(&e.run(&[])), ["skipped", "ran", "skipped", "skipped", "skipped", "skipped", "skipped"]);
 }
 
 #[test]
@@ -200,7 +209,7 @@ fn a_second_run_on_the_same_experiment_refuses() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("another pve run is working on experiment 'smoke'"));
     drop(lock);
-    assert_eq!(actions(&e.run(&[])), ["ran", "ran", "ran", "ran", "ran"]);
+    assert_eq!(actions(&e.run(&[])), ["ran"; 7]);
 }
 
 fn run_err(text: &str) -> String {
@@ -263,7 +272,7 @@ fn an_interrupted_training_resumes_from_its_checkpoint() {
     let e = Exp::new(&smoke_text());
     assert_eq!(
         actions(&e.run(&["--until", "collect_train"])),
-        ["ran", "not selected", "not selected", "not selected", "not selected"]
+        ["ran", "not selected", "not selected", "not selected", "not selected", "not selected", "not selected"]
     );
     // What a training killed after its first checkpoint leaves behind.
     let p = pve::pipeline::Pipeline::load(&e.file).unwrap();

@@ -58,7 +58,11 @@ fn pve_train_writes_a_model_python_can_load_and_a_complete_log() {
     let mut names: Vec<String> =
         std::fs::read_dir(&out).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
     names.sort();
-    assert_eq!(names, ["config.json", "log.parquet", "model.safetensors"], "no checkpoint or temporary left");
+    assert_eq!(
+        names,
+        ["config.json", "log.parquet", "model.safetensors", "snapshots.parquet"],
+        "no checkpoint or temporary left"
+    );
 
     let (enc, meta) = Encoder::load(&out.join("model.safetensors"), &Device::Cpu).unwrap();
     assert_eq!((enc.shape.image_size, enc.shape.state_dim), (16, 5));

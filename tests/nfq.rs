@@ -1,0 +1,152 @@
+//! NFQ learns on problems whose answer is known; its targets are what the docs say.
+
+use pve::nfq::{self, Env, NfqConfig, Outcome, QNet, Transition};
+use pve::task::Task;
+
+/// A chain of `n` cells; actions left / stay / right; reward pos / (n - 1) per decision (1 in
+/// the last cell). From cell 0 the optimal policy walks right and then stays.
+struct Chain {
+    n: usize,
+    pos: usize,
+    horizon: usize,
+}
+
+impl Chain {
+    fn state(&self) -> Vec<f32> {
+        (0..self.n).map(|i| if i == self.pos { 1.0 } else { 0.0 }).collect()
+    }
+}
+
+impl Env for Chain {
+    fn state_dim(&self) -> usize {
+        self.n
+    }
+    fn n_actions(&self) -> usize {
+        3
+    }
+    fn horizon(&self) -> usize {
+        self.horizon
+    }
+    fn max_cost(&self) -> f64 {
+        self.horizon as f64
+    }
+    fn reset(&mut self) -> anyhow::Result<Vec<f32>> {
+        self.pos = 0;
+        Ok(self.state())
+    }
+    fn step(&mut self, action: usize) -> anyhow::Result<Outcome> {
+        self.pos = match action {
+            0 => self.pos.saturating_sub(1),
+            1 => self.pos,
+            _ => (self.pos + 1).min(self.n - 1),
+        };
+        let reward = self.pos as f64 / (self.n - 1) as f64;
+        Ok(Outcome { state: self.state(), reward, rescaled: reward - 1.0 })
+    }
+}
+
+#[test]
+fn nfq_learns_the_optimal_policy_of_a_chain() {
+    let mut env = Chain { n: 6, pos: 0, horizon: 12 };
+    let cfg = NfqConfig { epochs: 30, hidden: 32, epsilon: 0.3, fit_epochs: 30, ..Default::default() };
+    let (q, curve) = nfq::run_trial(&mut env, &cfg, 0, &mut |_| {}).unwrap();
+    // Optimal return: 0.2 + 0.4 + 0.6 + 0.8 walking to the end, then 8 decisions at 1.
+    let optimal = 10.0;
+    let last = curve.last().unwrap();
+    assert!((last.ret - optimal).abs() < 1e-9, "greedy return after training: {curve:?}");
+    assert!(curve[0].ret < optimal - 1.0, "the first epoch's policy is already optimal");
+    assert_eq!(curve[0].transitions, 12);
+    for pos in 0..5 {
+        let mut s = vec![0.0f32; 6];
+        s[pos] = 1.0;
+        assert_eq!(q.greedy(&s).unwrap(), 2, "cell {pos}: the optimal action is right");
+    }
+    // A network that was never fitted does not know this (the test can fail).
+    let untrained = QNet::new(6, 32, 2, 3, 12.0, 0).unwrap();
+    let wrong = (0..5)
+        .filter(|&p| {
+            let mut s = vec![0.0f32; 6];
+            s[p] = 1.0;
+            untrained.greedy(&s).unwrap() != 2
+        })
+        .count();
+    assert!(wrong > 0, "the untrained network already walks right everywhere");
+}
+
+#[test]
+fn nfq_trials_are_reproducible() {
+    let cfg = NfqConfig { epochs: 4, hidden: 16, ..Default::default() };
+    let run = || {
+        let mut env = Chain { n: 4, pos: 0, horizon: 6 };
+        let (_, r) = nfq::run_trial(&mut env, &cfg, 3, &mut |_| {}).unwrap();
+        r.into_iter().map(|e| (e.ret, e.loss, e.transitions)).collect::<Vec<_>>()
+    };
+    assert_eq!(run(), run());
+}
+
+#[test]
+fn targets_are_reward_plus_best_next_q_clamped() {
+    let q = QNet::new(2, 8, 2, 3, 10.0, 1).unwrap();
+    let next = vec![0.5f32, -0.25];
+    let qn = q.q_values(&next, 2).unwrap();
+    let best = qn.iter().copied().fold(f32::MIN, f32::max) as f64;
+    let batch = vec![
+        Transition { state: vec![0.0, 0.0], action: 0, rescaled: -0.5, next: next.clone(), terminal: false },
+        Transition { state: vec![0.0, 0.0], action: 1, rescaled: -0.5, next: next.clone(), terminal: true },
+        Transition { state: vec![0.0, 0.0], action: 2, rescaled: -20.0, next: next.clone(), terminal: false },
+    ];
+    let t = nfq::targets(&q, &batch, 1.0, 10.0).unwrap();
+    assert!((t[0] - (-0.5 + best).clamp(-10.0, 0.0)).abs() < 1e-6, "{t:?} vs best next {best}");
+    assert_eq!(t[1], -0.5, "terminal: no future");
+    assert_eq!(t[2], -10.0, "clamped to -max_cost");
+    let t_disc = nfq::targets(&q, &batch[..1], 0.5, 10.0).unwrap();
+    assert!((t_disc[0] - (-0.5 + 0.5 * best).clamp(-10.0, 0.0)).abs() < 1e-6);
+}
+
+#[test]
+fn fit_reduces_the_error_on_the_taken_actions_only() {
+    let q = QNet::new(2, 16, 2, 3, 1.0, 2).unwrap();
+    let batch: Vec<Transition> = (0..8)
+        .map(|i| Transition {
+            state: vec![i as f32 / 8.0, 1.0 - i as f32 / 8.0],
+            action: i % 3,
+            rescaled: 0.0,
+            next: vec![0.0, 0.0],
+            terminal: true,
+        })
+        .collect();
+    let targets: Vec<f64> = (0..8).map(|i| -(i as f64) / 8.0).collect();
+    let err = |q: &QNet| -> f64 {
+        batch
+            .iter()
+            .zip(&targets)
+            .map(|(t, y)| (q.q_values(&t.state, 2).unwrap()[t.action] as f64 - y).powi(2))
+            .sum::<f64>()
+    };
+    let before = err(&q);
+    nfq::fit(&q, &batch, &targets, 200).unwrap();
+    let after = err(&q);
+    assert!(after < 0.05 * before && after < 0.01, "squared error {before} -> {after}");
+}
+
+#[test]
+fn discrete_actions_cover_every_combination() {
+    assert_eq!(Task::Pendulum.discrete_actions(), vec![vec![-1.0], vec![0.0], vec![1.0]]);
+    let b = Task::BallInCup.discrete_actions();
+    assert_eq!(b.len(), 9);
+    assert_eq!(b[0], vec![-1.0, -1.0]);
+    assert_eq!(b[5], vec![0.0, 1.0]);
+    assert_eq!(Task::Pendulum.action_repeat(), 4);
+    assert_eq!(Task::BallInCup.action_repeat(), 6);
+}
+
+#[test]
+fn bad_nfq_settings_are_named() {
+    let bad = NfqConfig { sources: vec!["pixels".into()], ..Default::default() };
+    let e = bad.validate().unwrap_err().to_string();
+    assert!(e.contains("nfq.sources") && e.contains("pixels"), "{e}");
+    let bad = NfqConfig { epsilon: 1.5, ..Default::default() };
+    assert!(bad.validate().unwrap_err().to_string().contains("nfq.epsilon"));
+    let bad = NfqConfig { horizon: Some(2), action_repeat: Some(4), ..Default::default() };
+    assert!(bad.validate().unwrap_err().to_string().contains("nfq.horizon"));
+}

@@ -1,0 +1,126 @@
+//! The smoke pipeline's nfq and viz outputs: the recording verifies with rerun's own tool and
+//! holds the documented entities with the right counts; PNGs are real pictures; NFQ's curve
+//! table has one row per (source, trial, epoch). Plus PCA against hand-computed projections.
+
+mod common;
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use pve::viz::Pca;
+
+const BIN: &str = env!("CARGO_BIN_EXE_pve");
+
+#[test]
+fn pca_matches_a_hand_computed_projection() {
+    // Points on the line y = 2x: one component, (1, 2) / sqrt(5), all the variance.
+    let x = [1.0, 2.0, -1.0, -2.0, 2.0, 4.0, -2.0, -4.0];
+    let pca = Pca::fit(&x, 2).unwrap();
+    let s5 = 5f64.sqrt();
+    assert!((pca.components[0][0] - 1.0 / s5).abs() < 1e-12 && (pca.components[0][1] - 2.0 / s5).abs() < 1e-12);
+    let ev = pca.explained();
+    assert!((ev[0] - 1.0).abs() < 1e-12 && ev[1].abs() < 1e-12, "{ev:?}");
+    let p = pca.project(&[1.0, 2.0]);
+    assert!((p[0] - s5).abs() < 1e-12 && p[1].abs() < 1e-12 && p[2] == 0.0, "{p:?}");
+    // Mean 10 per axis, no covariance; variances (sample, n - 1 = 5) 8/5, 2/5, 32/5 along
+    // axes 0, 1, 2: the components come out as axes 2, 0, 1.
+    let x = [12.0, 10.0, 10.0, 8.0, 10.0, 10.0, 10.0, 11.0, 10.0, 10.0, 9.0, 10.0, 10.0, 10.0, 14.0, 10.0, 10.0, 6.0];
+    let pca = Pca::fit(&x, 3).unwrap();
+    let expect = [[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]];
+    for (c, e) in pca.components.iter().zip(expect) {
+        for (a, b) in c.iter().zip(e) {
+            assert!((a - b).abs() < 1e-9, "{:?}", pca.components);
+        }
+    }
+    let var = [32.0 / 5.0, 8.0 / 5.0, 2.0 / 5.0];
+    for (a, b) in pca.variance.iter().zip(var) {
+        assert!((a - b).abs() < 1e-9, "{:?}", pca.variance);
+    }
+    assert_eq!(pca.project(&[12.0, 10.0, 10.0]), [0.0, 2.0, 0.0]);
+}
+
+/// Runs the smoke pipeline once into a temporary root.
+fn smoke() -> (tempfile::TempDir, PathBuf) {
+    let tmp = tempfile::tempdir().unwrap();
+    let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/smoke.toml");
+    let out = Command::new(BIN).arg("run").arg(&file).arg("--root").arg(tmp.path()).arg("--quiet").output().unwrap();
+    assert!(out.status.success(), "smoke pipeline failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    let dir = tmp.path().join("smoke");
+    (tmp, dir)
+}
+
+/// Fraction of non-white pixels and number of distinct colours of a PNG.
+fn png_content(path: &Path) -> (f64, usize) {
+    let dec = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(path).unwrap()));
+    let mut reader = dec.read_info().unwrap();
+    let mut buf = vec![0; reader.output_buffer_size().unwrap()];
+    let info = reader.next_frame(&mut buf).unwrap();
+    let px: Vec<&[u8]> = buf[..info.buffer_size()].chunks(3).collect();
+    let ink = px.iter().filter(|p| p.iter().any(|&c| c < 250)).count() as f64 / px.len() as f64;
+    let colours: BTreeSet<&[u8]> = px.iter().copied().collect();
+    (ink, colours.len())
+}
+
+#[test]
+fn smoke_pipeline_writes_nfq_curves_and_a_verified_recording() {
+    let (_tmp, dir) = smoke();
+    let p = pve::pipeline::Pipeline::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/smoke.toml")).unwrap();
+
+    // NFQ: one row per (source, trial, epoch).
+    let rows = pve::control::read_curves(&dir.join("nfq/curves.parquet")).unwrap();
+    let keys: BTreeSet<(String, usize, usize)> =
+        rows.iter().map(|r| (r.source.clone(), r.trial, r.result.epoch)).collect();
+    let n = p.nfq.sources.len() * p.nfq.trials * p.nfq.epochs;
+    assert_eq!((rows.len(), keys.len()), (n, n));
+    let horizon = p.nfq.horizon.unwrap() as f64;
+    assert!(rows.iter().all(|r| (0.0..=horizon).contains(&r.result.ret)), "returns outside [0, horizon]");
+    for f in ["curves.png", "summary.md", "q_networks.safetensors"] {
+        assert!(dir.join("nfq").join(f).exists(), "nfq/{f} missing");
+    }
+
+    // The recording: rerun's verifier accepts it ...
+    let viz = dir.join("viz");
+    let rrd = viz.join("recording.rrd");
+    let rerun = common::python().with_file_name("rerun");
+    let out = Command::new(&rerun).args(["rrd", "verify"]).arg(&rrd).output().unwrap();
+    assert!(
+        out.status.success(),
+        "rerun rrd verify failed:\n{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // ... and it holds the documented entities with the right counts.
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/read_rrd.py");
+    let out = Command::new(common::python()).arg(&script).arg(&rrd).output().unwrap();
+    assert!(out.status.success(), "read_rrd.py failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let test_frames = (p.collect_test.episodes * p.collect_test.steps) as u64;
+    let steps = p.collect_test.steps as u64;
+    assert_eq!(v["/states/positions"]["points"], test_frames, "{v}");
+    assert_eq!(v["/camera"]["rows"], steps, "{v}");
+    assert_eq!(v["/states/sequence"]["rows"], steps, "{v}");
+    assert_eq!(v["/states/sequence"]["last_points"], steps, "{v}");
+    assert_eq!(v["/states/velocity"]["rows"], steps - 1, "first step has no velocity: {v}");
+    let snapshots = pve::viz::read_snapshots(&dir.join("train/snapshots.parquet")).unwrap();
+    assert!(snapshots.len() >= 3, "snapshots at step 0, every 5 steps and the end");
+    assert_eq!(v["/training/states"]["rows"], snapshots.len() as u64, "{v}");
+    assert_eq!(v["/nfq/trained/mean"]["rows"], p.nfq.epochs as u64, "{v}");
+    assert!(v["/training/loss/variation"]["rows"].as_u64().unwrap() > 0, "{v}");
+    assert!(v["/training/alpha"]["rows"].as_u64().unwrap() > 0, "{v}");
+    assert_eq!(v["properties"]["experiment"], "smoke", "{v}");
+    assert_eq!(v["properties"]["task"], "pendulum", "{v}");
+
+    // PCA explained variance sums to one.
+    let pca: serde_json::Value = serde_json::from_slice(&std::fs::read(viz.join("pca.json")).unwrap()).unwrap();
+    let ev: f64 = pca["explained_variance_ratio"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).sum();
+    assert!((ev - 1.0).abs() < 1e-9, "{pca}");
+
+    // PNGs are pictures: ink and many colours (axes, text, points or curves).
+    for png in
+        [viz.join("positions.png"), viz.join("sequence.png"), viz.join("training.png"), dir.join("nfq/curves.png")]
+    {
+        let (ink, colours) = png_content(&png);
+        assert!(ink > 0.01 && colours > 20, "{} looks blank: {ink:.3} ink, {colours} colours", png.display());
+    }
+}
