@@ -203,6 +203,8 @@ pub struct SourceSummary {
     /// First epoch whose mean return reached 90% of the true-state final level.
     pub reaches_90: Option<usize>,
     pub seconds_per_epoch: f64,
+    /// Share of the wall time spent fitting the Q-network.
+    pub fit_share: f64,
 }
 
 /// Epochs averaged for a curve's final level.
@@ -357,11 +359,10 @@ pub fn summarise(rows: &[CurveRow], cfg: &NfqConfig) -> Vec<SourceSummary> {
         .map(|s| {
             let curve: Vec<f64> = per_epoch(rows, s, cfg.epochs).iter().map(|v| mean(v)).collect();
             let f = finals(s);
-            let secs: Vec<f64> = rows
-                .iter()
-                .filter(|r| &r.source == s && r.result.epoch + 1 == cfg.epochs)
-                .map(|r| r.result.seconds)
-                .collect();
+            let last: Vec<&EpochResult> =
+                rows.iter().filter(|r| &r.source == s && r.result.epoch + 1 == cfg.epochs).map(|r| &r.result).collect();
+            let secs: Vec<f64> = last.iter().map(|r| r.seconds).collect();
+            let fit: f64 = last.iter().map(|r| r.fit_seconds).sum();
             SourceSummary {
                 source: s.clone(),
                 final_mean: mean(&f),
@@ -369,6 +370,7 @@ pub fn summarise(rows: &[CurveRow], cfg: &NfqConfig) -> Vec<SourceSummary> {
                 best_mean: curve.iter().copied().fold(f64::MIN, f64::max),
                 reaches_90: true_final.and_then(|t| curve.iter().position(|&m| m >= 0.9 * t)),
                 seconds_per_epoch: mean(&secs) / cfg.epochs as f64,
+                fit_share: fit / secs.iter().sum::<f64>().max(1e-12),
             }
         })
         .collect()
@@ -379,8 +381,8 @@ fn report_markdown(task: Task, camera: &str, cfg: &NfqConfig, summary: &[SourceS
     let mut s = format!(
         "# NFQ on {task} ({camera} camera)\n\n{} trials x {} epochs per source; greedy return = sum of the task's \
          reward over {h} control steps (best possible {h}); final = mean of the last {} epochs.\n\n\
-         | source | final return (mean ± s.e.) | best epoch mean | first epoch >= 90% of true-state final | s/epoch |\n\
-         |---|---|---|---|---|\n",
+         | source | final return (mean ± s.e.) | best epoch mean | first epoch >= 90% of true-state final | s/epoch | s/trial | fitting |\n\
+         |---|---|---|---|---|---|---|\n",
         cfg.trials,
         cfg.epochs,
         FINAL_EPOCHS.min(cfg.epochs)
@@ -388,8 +390,15 @@ fn report_markdown(task: Task, camera: &str, cfg: &NfqConfig, summary: &[SourceS
     for r in summary {
         let reach = r.reaches_90.map_or("never".to_string(), |e| e.to_string());
         s += &format!(
-            "| {} | {:.2} ± {:.2} | {:.2} | {} | {:.2} |\n",
-            r.source, r.final_mean, r.final_stderr, r.best_mean, reach, r.seconds_per_epoch
+            "| {} | {:.2} ± {:.2} | {:.2} | {} | {:.2} | {:.1} | {:.0}% |\n",
+            r.source,
+            r.final_mean,
+            r.final_stderr,
+            r.best_mean,
+            reach,
+            r.seconds_per_epoch,
+            r.seconds_per_epoch * cfg.epochs as f64,
+            100.0 * r.fit_share
         );
     }
     s
@@ -405,6 +414,7 @@ pub fn write_curves(path: &Path, rows: &[CurveRow], metadata: &[(String, String)
         ("transitions", Arc::new(UInt32Array::from_iter_values(rows.iter().map(|r| r.result.transitions as u32)))),
         ("fit_loss", Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.result.loss)))),
         ("seconds", Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.result.seconds)))),
+        ("fit_seconds", Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.result.fit_seconds)))),
     ];
     crate::dataset::write_parquet(path, &RecordBatch::try_from_iter(cols)?, metadata)
 }
@@ -438,7 +448,7 @@ pub fn read_curves(path: &Path) -> Result<Vec<CurveRow>> {
         let source =
             col("source")?.as_string_opt::<i32>().with_context(|| format!("{}: 'source' is not a string", ctx()))?;
         let (trial, epoch, steps, transitions) = (u("trial")?, u("epoch")?, u("steps")?, u("transitions")?);
-        let (ret, loss, seconds) = (f("return")?, f("fit_loss")?, f("seconds")?);
+        let (ret, loss, seconds, fit_seconds) = (f("return")?, f("fit_loss")?, f("seconds")?, f("fit_seconds")?);
         for i in 0..b.num_rows() {
             rows.push(CurveRow {
                 source: source.value(i).to_string(),
@@ -450,6 +460,7 @@ pub fn read_curves(path: &Path) -> Result<Vec<CurveRow>> {
                     transitions: transitions[i] as usize,
                     loss: loss[i],
                     seconds: seconds[i],
+                    fit_seconds: fit_seconds[i],
                 },
             });
         }

@@ -292,7 +292,10 @@ pub struct EpochResult {
     pub transitions: usize,
     /// Fit loss of the last Q-iteration (normalised units).
     pub loss: f64,
+    /// Wall time since the trial began, and the part of it spent fitting (targets + Rprop);
+    /// the rest is running episodes (simulation, rendering, encoding, greedy actions).
     pub seconds: f64,
+    pub fit_seconds: f64,
 }
 
 /// Runs one episode; with `epsilon` > 0 some actions are random. Returns the transitions and
@@ -329,15 +332,18 @@ pub fn run_trial(
     let mut batch: Vec<Transition> = Vec::new();
     let mut results = Vec::with_capacity(cfg.epochs);
     let start = std::time::Instant::now();
+    let mut fit_seconds = 0.0;
     for epoch in 0..cfg.epochs {
         for _ in 0..cfg.episodes_per_epoch {
             batch.extend(episode(env, &q, cfg.epsilon, &mut rng)?.0);
         }
         let mut loss = 0.0;
+        let fit_start = std::time::Instant::now();
         for _ in 0..cfg.iterations {
             let t = targets(&q, &batch, cfg.discount, env.max_cost())?;
             loss = fit(&q, &batch, &t, cfg.fit_epochs)?;
         }
+        fit_seconds += fit_start.elapsed().as_secs_f64();
         let (eval, ret) = episode(env, &q, 0.0, &mut rng)?;
         let r = EpochResult {
             epoch,
@@ -346,6 +352,7 @@ pub fn run_trial(
             transitions: batch.len(),
             loss,
             seconds: start.elapsed().as_secs_f64(),
+            fit_seconds,
         };
         on_epoch(&r);
         results.push(r);
