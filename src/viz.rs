@@ -4,7 +4,7 @@
 //! - `/states/positions`: the test split's position states in the first three principal
 //!   components (PCA fitted on the training split), coloured by reward (blue low, red high);
 //! - `/states/sequence` and `/camera`: one test episode on the `step` timeline, its positions
-//!   as black points and its velocity states as arrows in the same projection (drawn at one
+//!   as black points and its velocity states as arrows (`/states/sequence/velocity`) in the same projection (drawn at one
 //!   control step's length, s_v / alpha), with the camera image of each step;
 //! - `/training/states`: the training snapshots (the same held-out frames encoded every
 //!   `train.snapshot_every` steps) on the `train_step` timeline, each in its own PCA, with every
@@ -219,7 +219,7 @@ pub fn viz(inp: &VizInputs, out: &Path) -> Result<VizReport> {
             if v.iter().all(|x| x.is_finite()) {
                 let dv = pca.project_vector(&v.iter().map(|&x| x as f64 / alpha.max(1e-12)).collect::<Vec<_>>());
                 rec.log(
-                    "states/velocity",
+                    "states/sequence/velocity",
                     &rerun::Arrows3D::from_vectors([f32x3(dv)])
                         .with_origins([f32x3(proj[i])])
                         .with_colors([rerun::Color::from_rgb(0, 0, 0)]),

@@ -101,7 +101,7 @@ fn smoke_pipeline_writes_nfq_curves_and_a_verified_recording() {
     assert_eq!(v["/camera"]["rows"], steps, "{v}");
     assert_eq!(v["/states/sequence"]["rows"], steps, "{v}");
     assert_eq!(v["/states/sequence"]["last_points"], steps, "{v}");
-    assert_eq!(v["/states/velocity"]["rows"], steps - 1, "first step has no velocity: {v}");
+    assert_eq!(v["/states/sequence/velocity"]["rows"], steps - 1, "first step has no velocity: {v}");
     let snapshots = pve::viz::read_snapshots(&dir.join("train/snapshots.parquet")).unwrap();
     assert!(snapshots.len() >= 3, "snapshots at step 0, every 5 steps and the end");
     assert_eq!(v["/training/states"]["rows"], snapshots.len() as u64, "{v}");
@@ -123,4 +123,64 @@ fn smoke_pipeline_writes_nfq_curves_and_a_verified_recording() {
         let (ink, colours) = png_content(&png);
         assert!(ink > 0.01 && colours > 20, "{} looks blank: {ink:.3} ink, {colours} colours", png.display());
     }
+}
+
+#[test]
+fn nfq_and_viz_reproduce_their_results_and_name_bad_inputs() {
+    let (_a, first) = smoke();
+    let (_b, second) = smoke();
+    for f in ["nfq/q_networks.safetensors", "viz/pca.json", "train/snapshots.parquet"] {
+        assert_eq!(std::fs::read(first.join(f)).unwrap(), std::fs::read(second.join(f)).unwrap(), "{f} differs");
+    }
+    let returns = |d: &Path| -> Vec<f64> {
+        pve::control::read_curves(&d.join("nfq/curves.parquet")).unwrap().iter().map(|r| r.result.ret).collect()
+    };
+    assert_eq!(returns(&first), returns(&second));
+
+    // Bad input: clear errors naming what is missing, and no output left behind.
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("nfq-out");
+    let r = Command::new(BIN)
+        .args(["nfq", "--model"])
+        .arg(tmp.path().join("nope"))
+        .arg("--encoded")
+        .arg(first.join("encode"))
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(!r.status.success());
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert!(err.contains("nope/model.safetensors"), "{err}");
+    assert!(!out.exists());
+    let r = Command::new(BIN)
+        .args(["viz", "--model"])
+        .arg(first.join("train"))
+        .arg("--encoded")
+        .arg(first.join("encode"))
+        .arg("--test")
+        .arg(first.join("collect_test"))
+        .args(["--episode", "99", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(!r.status.success());
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert!(err.contains("viz.episode = 99") && err.contains("4 episodes"), "{err}");
+    assert!(!out.exists());
+    let cfg = tmp.path().join("nfq.toml");
+    std::fs::write(&cfg, "trials = 2\nepsilom = 0.5\n").unwrap();
+    let r = Command::new(BIN)
+        .args(["nfq", "--model"])
+        .arg(first.join("train"))
+        .arg("--encoded")
+        .arg(first.join("encode"))
+        .arg("--config")
+        .arg(&cfg)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert!(!r.status.success() && err.contains("nfq.toml") && err.contains("epsilom"), "{err}");
 }
