@@ -511,9 +511,14 @@ impl Trainer {
         self.cfg.alpha * (into / self.cfg.ramp_steps.max(1) as f64).min(1.0)
     }
 
-    /// Auto weights, the paper's hand-tuning heuristic automated: a prior's weight is set so
-    /// that its weighted gradient norm in the encoder parameters equals the variation prior's
-    /// (weight 1), averaged (geometrically) over `auto_calibration` measurements and then held.
+    /// Auto weights, the paper's hand-tuning heuristic automated: the m other priors (slowness,
+    /// the velocity priors, controllability where used) share the balance against the one
+    /// that pushes them apart (variation, weight 1): each prior's weight is set so that its
+    /// weighted gradient norm in the encoder parameters is 1/m of the variation prior's,
+    /// averaged (geometrically) over `auto_calibration` measurements and then held. (Equal
+    /// norms each, our first rule, let the m priors together outweigh variation m to 1: the
+    /// pendulum's states shrank until variation saturated. The paper's Table 2 weights give
+    /// the pendulum weighted norms of 0.7, 0.5, 0.3, 0.3 against variation's 1.7: about 1/m.)
     /// Measured at the untrained network the balance is meaningless (its states are nearly
     /// constant, so slowness has almost no gradient and got weights of ~300 that collapsed the
     /// states), and weights that keep adapting have no fixed point (balancing magnitudes alone
@@ -521,7 +526,9 @@ impl Trainer {
     /// the states have formed: after `auto_warmup` steps of phase 1 for slowness, after the
     /// alpha ramp for the velocity priors.
     fn auto_weights(&mut self, norms: &BTreeMap<Prior, f64>) {
-        let Some(&reference) = norms.get(&Prior::Variation) else { return };
+        let Some(&variation) = norms.get(&Prior::Variation) else { return };
+        let m = self.cfg.active(self.task).iter().filter(|p| **p != Prior::Variation).count().max(1);
+        let reference = variation / m as f64;
         let warming = self.progress.phase == 1 && self.progress.step < self.cfg.auto_warmup as u64;
         let ramping = self.alpha() < self.cfg.alpha;
         for (&p, &g) in norms {

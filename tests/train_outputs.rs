@@ -183,12 +183,14 @@ fn auto_weights_balance_the_gradient_norms_then_hold() {
     t.run(&data, |r| rows.push(r.clone()), |_| Ok(())).unwrap();
     let g = |r: &train::LogRow, p: Prior| r.grad_norm[p as usize].unwrap();
     // Unit weights through the warm-up; one measurement then sets the weight that makes the
-    // prior's weighted gradient norm equal the variation prior's, and it is held.
+    // prior's weighted gradient norm 1/m of the variation prior's (m = 4 pulling priors on
+    // the pendulum: slowness, inertia, inertia_abs, conservation), and it is held.
+    let m = 4.0;
     assert!(rows[..4].iter().all(|r| r.weight[Prior::Slowness as usize] == 1.0));
     let cal = &rows[4];
     assert_eq!(cal.step, 4);
     let w = cal.weight[Prior::Slowness as usize];
-    assert!((w * g(cal, Prior::Slowness) / g(cal, Prior::Variation) - 1.0).abs() < 1e-9);
+    assert!((m * w * g(cal, Prior::Slowness) / g(cal, Prior::Variation) - 1.0).abs() < 1e-9);
     assert!(rows[4..].iter().all(|r| r.weight[Prior::Slowness as usize] == w));
     // Velocity priors: weight 1 while alpha ramps, calibrated at full alpha, then held.
     assert!(
@@ -200,7 +202,7 @@ fn auto_weights_balance_the_gradient_norms_then_hold() {
     assert!(full.len() >= 2, "{} rows at full alpha", full.len());
     for p in [Prior::Inertia, Prior::InertiaAbs, Prior::Conservation] {
         let w = full[0].weight[p as usize];
-        assert!((w * g(full[0], p) / g(full[0], Prior::Variation) - 1.0).abs() < 1e-9, "{p:?}");
+        assert!((m * w * g(full[0], p) / g(full[0], Prior::Variation) - 1.0).abs() < 1e-9, "{p:?}");
         assert!(full.iter().all(|r| r.weight[p as usize] == w), "{p:?} held after calibration");
         assert_eq!(t.progress.weights[&p], w);
     }
