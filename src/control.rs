@@ -312,9 +312,7 @@ pub fn nfq(
     qmeta.insert("scale".into(), (cfg.horizon.unwrap_or(0) / repeat * repeat).to_string());
     crate::encoder::save_safetensors(&out.join(QNETS), &qnets, qmeta)?;
     plot_curves(&out.join(CURVES_PNG), &format!("NFQ on {task} ({camera} camera)"), &rows, &cfg)?;
-    let tmp = crate::mcap_file::temp_path(&out.join(SUMMARY));
-    std::fs::write(&tmp, &markdown)?;
-    std::fs::rename(&tmp, out.join(SUMMARY))?;
+    crate::mcap_file::write_bytes(&out.join(SUMMARY), &markdown)?;
     Ok(NfqReport { rows, summary, markdown, seconds: start.elapsed().as_secs_f64() })
 }
 

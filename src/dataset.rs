@@ -89,20 +89,12 @@ pub fn write_parquet(path: &Path, batch: &RecordBatch, metadata: &[(String, Stri
         .set_compression(Compression::ZSTD(ZstdLevel::default()))
         .set_key_value_metadata(Some(kv))
         .build();
-    let tmp = mcap_file::temp_path(path);
-    let write = || -> Result<()> {
-        let file = File::create(&tmp)?;
-        let mut w = ArrowWriter::try_new(file, batch.schema(), Some(props))?;
+    mcap_file::write_atomically(path, |tmp| {
+        let mut w = ArrowWriter::try_new(File::create(tmp)?, batch.schema(), Some(props))?;
         w.write(batch)?;
         w.into_inner()?.sync_all()?;
-        std::fs::rename(&tmp, path)?;
         Ok(())
-    };
-    let r = write();
-    if r.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    r.with_context(|| format!("writing {}", path.display()))
+    })
 }
 
 pub fn read_manifest(path: &Path) -> Result<Vec<ManifestRow>> {

@@ -180,10 +180,5 @@ pub fn save_safetensors(
     ensure!(canonical.len() <= n, "safetensors header grew when sorted");
     bytes[8..8 + n].fill(b' ');
     bytes[8..8 + canonical.len()].copy_from_slice(&canonical);
-    let tmp = crate::mcap_file::temp_path(path);
-    let r = std::fs::write(&tmp, &bytes).and_then(|()| std::fs::rename(&tmp, path));
-    if r.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    r.with_context(|| format!("writing {}", path.display()))
+    crate::mcap_file::write_bytes(path, &bytes)
 }

@@ -108,20 +108,12 @@ pub fn contact_sheet(path: &Path, png_path: &Path, rows: usize) -> Result<()> {
 
 /// Writes an RGB image as PNG, atomically (temp name, then rename).
 pub fn write_png(path: &Path, w: usize, h: usize, rgb: &[u8]) -> Result<()> {
-    use anyhow::Context;
-    let tmp = crate::mcap_file::temp_path(path);
-    let write = || -> Result<()> {
-        let file = std::fs::File::create(&tmp)?;
+    crate::mcap_file::write_atomically(path, |tmp| {
+        let file = std::fs::File::create(tmp)?;
         let mut enc = png::Encoder::new(std::io::BufWriter::new(file), w as u32, h as u32);
         enc.set_color(png::ColorType::Rgb);
         enc.set_depth(png::BitDepth::Eight);
         enc.write_header()?.write_image_data(rgb)?;
-        std::fs::rename(&tmp, path)?;
         Ok(())
-    };
-    let r = write();
-    if r.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    r.with_context(|| format!("writing {}", path.display()))
+    })
 }

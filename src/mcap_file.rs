@@ -121,15 +121,26 @@ pub fn temp_path(path: &Path) -> PathBuf {
     path.with_file_name(format!(".{name}.tmp-{}-{tag:08x}", std::process::id()))
 }
 
-/// Writes `episodes` (consecutive ids from `info.first_episode`) to `path`, atomically.
-pub fn write(path: &Path, info: &FileInfo, episodes: &[Episode]) -> Result<()> {
+/// Writes a file atomically: `write` fills a temporary name beside `path`, which is renamed
+/// to `path` only if it succeeds (and removed if it does not).
+pub fn write_atomically(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
     let tmp = temp_path(path);
-    let result = write_to(&tmp, info, episodes)
+    let result = write(&tmp)
         .and_then(|()| std::fs::rename(&tmp, path).with_context(|| format!("renaming into {}", path.display())));
     if result.is_err() {
         let _ = std::fs::remove_file(&tmp);
     }
     result.with_context(|| format!("writing {}", path.display()))
+}
+
+/// Writes bytes to `path` atomically.
+pub fn write_bytes(path: &Path, bytes: impl AsRef<[u8]>) -> Result<()> {
+    write_atomically(path, |tmp| Ok(std::fs::write(tmp, bytes)?))
+}
+
+/// Writes `episodes` (consecutive ids from `info.first_episode`) to `path`, atomically.
+pub fn write(path: &Path, info: &FileInfo, episodes: &[Episode]) -> Result<()> {
+    write_atomically(path, |tmp| write_to(tmp, info, episodes))
 }
 
 fn write_to(path: &Path, info: &FileInfo, episodes: &[Episode]) -> Result<()> {

@@ -80,6 +80,32 @@ fn err<E: std::fmt::Display>(e: E) -> anyhow::Error {
     anyhow::anyhow!("{e}")
 }
 
+type Chart<'a, 'b> = ChartContext<
+    'a,
+    BitMapBackend<'b>,
+    Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
+>;
+type Root<'b> = DrawingArea<BitMapBackend<'b>, plotters::coord::Shift>;
+
+/// A titled chart with axes and grid over the given ranges.
+fn chart<'a, 'b>(
+    root: &'a Root<'b>,
+    title: &str,
+    x: (f64, f64),
+    y: (f64, f64),
+    desc: (&str, &str),
+) -> Result<Chart<'a, 'b>> {
+    let mut chart = ChartBuilder::on(root)
+        .caption(title, ("sans-serif", 22))
+        .margin(15)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(x.0..x.1, y.0..y.1)
+        .map_err(err)?;
+    chart.configure_mesh().x_desc(desc.0).y_desc(desc.1).draw().map_err(err)?;
+    Ok(chart)
+}
+
 /// A curve with two shaded bands around it (e.g. standard error inside, min-max outside).
 pub struct Band {
     pub name: String,
@@ -95,14 +121,7 @@ pub fn bands(path: &Path, title: &str, x_desc: &str, y_desc: &str, series: &[Ban
     let (x0, x1) = range(series.iter().flat_map(|b| b.x.iter().copied()))?;
     let (y0, y1) = range(series.iter().flat_map(|b| b.outer.iter().flat_map(|&(a, c)| [a, c]).chain(b.mean.clone())))?;
     render(path, |root| {
-        let mut chart = ChartBuilder::on(&root)
-            .caption(title, ("sans-serif", 22))
-            .margin(15)
-            .x_label_area_size(40)
-            .y_label_area_size(60)
-            .build_cartesian_2d(x0..x1, y0..y1)
-            .map_err(err)?;
-        chart.configure_mesh().x_desc(x_desc).y_desc(y_desc).draw().map_err(err)?;
+        let mut chart = chart(&root, title, (x0, x1), (y0, y1), (x_desc, y_desc))?;
         for (i, b) in series.iter().enumerate() {
             let c = PALETTE[i % PALETTE.len()];
             for (band, alpha) in [(&b.outer, 0.12), (&b.inner, 0.3)] {
@@ -138,14 +157,7 @@ pub fn lines(path: &Path, title: &str, x_desc: &str, y_desc: &str, series: &[Lin
     let (x0, x1) = range(series.iter().flat_map(|l| l.points.iter().map(|p| p.0)))?;
     let (y0, y1) = range(series.iter().flat_map(|l| l.points.iter().map(|p| p.1)))?;
     render(path, |root| {
-        let mut chart = ChartBuilder::on(&root)
-            .caption(title, ("sans-serif", 22))
-            .margin(15)
-            .x_label_area_size(40)
-            .y_label_area_size(60)
-            .build_cartesian_2d(x0..x1, y0..y1)
-            .map_err(err)?;
-        chart.configure_mesh().x_desc(x_desc).y_desc(y_desc).draw().map_err(err)?;
+        let mut chart = chart(&root, title, (x0, x1), (y0, y1), (x_desc, y_desc))?;
         for (i, l) in series.iter().enumerate() {
             let c = PALETTE[i % PALETTE.len()];
             let pts: Vec<(f64, f64)> =
@@ -181,14 +193,7 @@ pub fn scatter(
     let (x0, x1) = range(all().map(|p| p.0))?;
     let (y0, y1) = range(all().map(|p| p.1))?;
     render(path, |root| {
-        let mut chart = ChartBuilder::on(&root)
-            .caption(title, ("sans-serif", 22))
-            .margin(15)
-            .x_label_area_size(40)
-            .y_label_area_size(60)
-            .build_cartesian_2d(x0..x1, y0..y1)
-            .map_err(err)?;
-        chart.configure_mesh().x_desc(axes.0).y_desc(axes.1).draw().map_err(err)?;
+        let mut chart = chart(&root, title, (x0, x1), (y0, y1), axes)?;
         chart.draw_series(points.iter().map(|&(x, y, c)| Circle::new((x, y), 2, c.filled()))).map_err(err)?;
         chart
             .draw_series(segments.iter().map(|&(a, b)| PathElement::new(vec![a, b], BLACK.stroke_width(1))))

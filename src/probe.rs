@@ -334,9 +334,7 @@ pub fn probe(encode_dir: &Path, out: &Path, cfg: &ProbeConfig) -> Result<ProbeRe
     let provenance = serde_json::json!({ "probe": cfg, "encode": meta, "versions": crate::versions() }).to_string();
     crate::dataset::write_parquet(&out.join("metrics.parquet"), &batch, &[("pve".into(), provenance)])?;
     let markdown = report(task, &camera, &targets, &results, cfg);
-    let tmp = crate::mcap_file::temp_path(&out.join("report.md"));
-    std::fs::write(&tmp, &markdown)?;
-    std::fs::rename(&tmp, out.join("report.md"))?;
+    crate::mcap_file::write_bytes(&out.join("report.md"), &markdown)?;
     Ok(ProbeReport { results, targets, markdown })
 }
 

@@ -924,9 +924,7 @@ pub fn train(data_dir: &Path, out: &Path, cfg: &TrainConfig, opts: &TrainOptions
     if cfg.snapshot_every > 0 {
         write_snapshots(&out.join(SNAPSHOTS), &data, cfg, &trainer.progress.snapshots)?;
     }
-    let tmp = crate::mcap_file::temp_path(&out.join(CONFIG));
-    std::fs::write(&tmp, serde_json::to_string_pretty(&record)? + "\n")?;
-    std::fs::rename(&tmp, out.join(CONFIG))?;
+    crate::mcap_file::write_bytes(&out.join(CONFIG), serde_json::to_string_pretty(&record)? + "\n")?;
     // The model is written last: its presence marks a finished training.
     save_safetensors(&out.join(MODEL), &trainer.enc.tensors(), trainer.metadata(&record)?)?;
     if ckpt.exists() {

@@ -181,13 +181,13 @@ pub fn viz(inp: &VizInputs, out: &Path) -> Result<VizReport> {
     ensure!(!rows.is_empty(), "test episode {} is not in the encode table", ep.id);
 
     let rrd = out.join(RECORDING);
-    let tmp = crate::mcap_file::temp_path(&rrd);
     let model_hash = {
         use sha2::Digest;
         format!("{:x}", sha2::Sha256::digest(std::fs::read(inp.train.join(crate::train::MODEL))?))
     };
-    let written = (|| -> Result<usize> {
-        let rec = rerun::RecordingStreamBuilder::new("pve").save(&tmp)?;
+    let mut snapshots = 0;
+    crate::mcap_file::write_atomically(&rrd, |tmp| {
+        let rec = rerun::RecordingStreamBuilder::new("pve").save(tmp)?;
         rec.send_recording_name(inp.experiment)?;
         let text = |v: &str| [rerun::components::Text::from(v)];
         rec.send_property(
@@ -227,24 +227,14 @@ pub fn viz(inp: &VizInputs, out: &Path) -> Result<VizReport> {
             }
         }
         rec.reset_time();
-        let snapshots = log_training(&rec, inp.train)?;
+        snapshots = log_training(&rec, inp.train)?;
         if let Some(nfq) = inp.nfq {
             log_nfq(&rec, nfq)?;
         }
         rec.flush_blocking().map_err(|e| anyhow::anyhow!("flushing the recording: {e}"))?;
         drop(rec);
-        Ok(snapshots)
-    })();
-    let snapshots = match written {
-        Ok(n) => {
-            std::fs::rename(&tmp, &rrd)?;
-            n
-        }
-        Err(e) => {
-            let _ = std::fs::remove_file(&tmp);
-            return Err(e.context(format!("writing {}", rrd.display())));
-        }
-    };
+        Ok(())
+    })?;
 
     let explained = pca.explained();
     let json = serde_json::json!({
@@ -254,9 +244,7 @@ pub fn viz(inp: &VizInputs, out: &Path) -> Result<VizReport> {
         "model_sha256": model_hash,
         "versions": crate::versions(),
     });
-    let tmp = crate::mcap_file::temp_path(&out.join(PCA_JSON));
-    std::fs::write(&tmp, serde_json::to_string_pretty(&json)? + "\n")?;
-    std::fs::rename(&tmp, out.join(PCA_JSON))?;
+    crate::mcap_file::write_bytes(&out.join(PCA_JSON), serde_json::to_string_pretty(&json)? + "\n")?;
 
     let title = format!("{} ({} camera)", info.task, info.camera);
     let ev = |i: usize| explained.get(i).copied().unwrap_or(0.0) * 100.0;
