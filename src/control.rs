@@ -221,7 +221,6 @@ pub fn nfq(
     progress: bool,
 ) -> Result<NfqReport> {
     let start = Instant::now();
-    cfg.validate()?;
     let model_path = model_dir.join(crate::train::MODEL);
     let (trained, meta) = Encoder::load(&model_path, &Device::Cpu)?;
     let get = |k: &str| meta.get(k).with_context(|| format!("{}: metadata '{k}' missing", model_path.display()));
@@ -232,6 +231,7 @@ pub fn nfq(
     let camera = record["data_collect"]["camera"].as_str().unwrap_or(task.default_camera()).to_string();
     let random = Encoder::new(EncoderShape { ..trained.shape }, seed, DType::F32, &Device::Cpu)?;
     let cfg = cfg.clone().resolve(task);
+    cfg.validate()?;
     let mut stats = HashMap::new();
     for s in &cfg.sources {
         stats.insert(s.clone(), source_stats(encode_dir, s, task)?);

@@ -127,8 +127,10 @@ impl NfqConfig {
                 SOURCES.join(", ")
             );
         }
-        let (h, r) = (self.horizon.unwrap_or(1), self.action_repeat.unwrap_or(1));
-        ensure!(r >= 1 && h >= r, "nfq.horizon ({h}) must be at least nfq.action_repeat ({r}) >= 1");
+        ensure!(self.action_repeat != Some(0), "nfq.action_repeat must be at least 1");
+        if let (Some(h), Some(r)) = (self.horizon, self.action_repeat) {
+            ensure!(h >= r, "nfq.horizon ({h}) must be at least nfq.action_repeat ({r})");
+        }
         ensure!(self.hidden >= 1 && self.layers >= 1, "nfq.hidden and nfq.layers must be at least 1");
         ensure!(self.iterations >= 1 && self.fit_epochs >= 1, "nfq.iterations and nfq.fit_epochs must be at least 1");
         ensure!(self.episodes_per_epoch >= 1, "nfq.episodes_per_epoch must be at least 1");

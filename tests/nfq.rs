@@ -149,4 +149,8 @@ fn bad_nfq_settings_are_named() {
     assert!(bad.validate().unwrap_err().to_string().contains("nfq.epsilon"));
     let bad = NfqConfig { horizon: Some(2), action_repeat: Some(4), ..Default::default() };
     assert!(bad.validate().unwrap_err().to_string().contains("nfq.horizon"));
+    // A repeat alone is fine: the horizon comes from the task.
+    let ok = NfqConfig { action_repeat: Some(2), ..Default::default() }.resolve(Task::Pendulum);
+    ok.validate().unwrap();
+    assert_eq!((ok.horizon, ok.action_repeat), (Some(100), Some(2)));
 }
