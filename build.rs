@@ -63,8 +63,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "src/tasks/ball_in_cup.xml",
         "Cargo.lock",
     ];
+    // nfq.rs and control.rs: viz shows the curves, whose fingerprint leaves them out.
     let viz_files = [
         "src/viz.rs",
+        "src/nfq.rs",
         "src/plot.rs",
         "src/encode.rs",
         "src/train.rs",

@@ -160,9 +160,25 @@ pub fn column_stats(rows: &[f32], d: usize) -> (Vec<f32>, Vec<f32>) {
 }
 
 /// The states of a source over the training split, from the encode stage's tables.
-fn source_stats(encode_dir: &Path, source: &str, task: Task) -> Result<(Vec<f32>, Vec<f32>)> {
+/// Checks that the table was encoded from this model (by its sha256) with k-dimensional states.
+fn source_stats(
+    encode_dir: &Path,
+    source: &str,
+    task: Task,
+    model_sha256: &str,
+    k: usize,
+) -> Result<(Vec<f32>, Vec<f32>)> {
     let table = if source == "random" { "random_train.parquet" } else { "trained_train.parquet" };
-    let e = encode::read(&encode_dir.join(table))?;
+    let path = encode_dir.join(table);
+    let meta = encode::read_metadata(&path)?;
+    ensure!(
+        meta["model_sha256"].as_str() == Some(model_sha256),
+        "{} was encoded from another model (model_sha256 {}), not this one ({model_sha256}): rerun pve encode",
+        path.display(),
+        meta["model_sha256"]
+    );
+    let e = encode::read(&path)?;
+    ensure!(e.k == k, "{}: states have {} dimensions, the model {k}", path.display(), e.k);
     if source == "true_state" {
         let names = task.target_names();
         let cols: Vec<&[f64]> = names
@@ -223,18 +239,21 @@ pub fn nfq(
     let start = Instant::now();
     let model_path = model_dir.join(crate::train::MODEL);
     let (trained, meta) = Encoder::load(&model_path, &Device::Cpu)?;
-    let get = |k: &str| meta.get(k).with_context(|| format!("{}: metadata '{k}' missing", model_path.display()));
-    let alpha: f64 = get("alpha")?.parse()?;
-    let seed: u64 = get("seed")?.parse()?;
-    let task: Task = get("task")?.parse()?;
-    let record: serde_json::Value = serde_json::from_str(get("record")?)?;
-    let camera = record["data_collect"]["camera"].as_str().unwrap_or(task.default_camera()).to_string();
+    let bad = |k: &str| format!("{}: metadata '{k}' missing or malformed", model_path.display());
+    let get = |k: &str| meta.get(k).with_context(|| bad(k));
+    let alpha: f64 = get("alpha")?.parse().with_context(|| bad("alpha"))?;
+    let seed: u64 = get("seed")?.parse().with_context(|| bad("seed"))?;
+    let task: Task = get("task")?.parse().with_context(|| bad("task"))?;
+    let record: serde_json::Value = serde_json::from_str(get("record")?).with_context(|| bad("record"))?;
+    let camera = record["data_collect"]["camera"].as_str().with_context(|| bad("record.data_collect.camera"))?;
+    let camera = task.camera(camera).with_context(|| bad("record.data_collect.camera"))?.to_string();
     let random = Encoder::new(EncoderShape { ..trained.shape }, seed, DType::F32, &Device::Cpu)?;
     let cfg = cfg.clone().resolve(task);
     cfg.validate()?;
+    let model_hash = format!("{:x}", Sha256::digest(std::fs::read(&model_path)?));
     let mut stats = HashMap::new();
     for s in &cfg.sources {
-        stats.insert(s.clone(), source_stats(encode_dir, s, task)?);
+        stats.insert(s.clone(), source_stats(encode_dir, s, task, &model_hash, trained.shape.state_dim)?);
     }
     let jobs: Vec<(String, usize)> =
         cfg.sources.iter().flat_map(|s| (0..cfg.trials).map(move |t| (s.clone(), t))).collect();
@@ -265,8 +284,14 @@ pub fn nfq(
                             _ => View::TrueState,
                         };
                         let mut env = TaskEnv::new(&mut sim, view, &cfg, stats[source].clone());
-                        let (q, r) = nfq::run_trial(&mut env, &cfg, cfg.seed + *trial as u64, &mut |_| bar.inc(1))
-                            .with_context(|| format!("nfq trial {trial} on {source} states"))?;
+                        let r = nfq::run_trial(&mut env, &cfg, cfg.seed + *trial as u64, &mut |_| bar.inc(1));
+                        let (q, r) = match r {
+                            Ok(x) => x,
+                            Err(e) => {
+                                next.store(jobs.len(), Ordering::Relaxed); // the other workers stop too
+                                return Err(e.context(format!("nfq trial {trial} on {source} states")));
+                            }
+                        };
                         done.push((j, q, r));
                     }
                 })
@@ -292,7 +317,6 @@ pub fn nfq(
     }
     let summary = summarise(&rows, &cfg);
     let markdown = report_markdown(task, &camera, &cfg, &summary);
-    let model_hash = format!("{:x}", Sha256::digest(std::fs::read(&model_path)?));
     let metadata = serde_json::json!({
         "format": "pve-nfq/1",
         "task": task,
@@ -366,7 +390,7 @@ pub fn summarise(rows: &[CurveRow], cfg: &NfqConfig) -> Vec<SourceSummary> {
                 final_mean: mean(&f),
                 final_stderr: stderr(&f),
                 best_mean: curve.iter().copied().fold(f64::MIN, f64::max),
-                reaches_90: true_final.and_then(|t| curve.iter().position(|&m| m >= 0.9 * t)),
+                reaches_90: true_final.filter(|t| *t > 0.0).and_then(|t| curve.iter().position(|&m| m >= 0.9 * t)),
                 seconds_per_epoch: mean(&secs) / cfg.epochs as f64,
                 fit_share: fit / secs.iter().sum::<f64>().max(1e-12),
             }
@@ -375,7 +399,8 @@ pub fn summarise(rows: &[CurveRow], cfg: &NfqConfig) -> Vec<SourceSummary> {
 }
 
 fn report_markdown(task: Task, camera: &str, cfg: &NfqConfig, summary: &[SourceSummary]) -> String {
-    let h = cfg.horizon.unwrap_or(0);
+    let repeat = cfg.action_repeat.unwrap_or(1);
+    let h = cfg.horizon.unwrap_or(0) / repeat * repeat;
     let mut s = format!(
         "# NFQ on {task} ({camera} camera)\n\n{} trials x {} epochs per source; greedy return = sum of the task's \
          reward over {h} control steps (best possible {h}); final = mean of the last {} epochs.\n\n\

@@ -176,6 +176,20 @@ pub fn read(path: &Path) -> Result<Encoded> {
     Ok(e)
 }
 
+/// The `pve` key-value metadata of an encode table (encoder, split, model_sha256, ...).
+pub fn read_metadata(path: &Path) -> Result<serde_json::Value> {
+    let file = std::fs::File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
+    let builder = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
+        .with_context(|| format!("{}: not a Parquet file", path.display()))?;
+    let kv = builder.metadata().file_metadata().key_value_metadata().cloned().unwrap_or_default();
+    let text = kv
+        .iter()
+        .find(|k| k.key == "pve")
+        .and_then(|k| k.value.clone())
+        .with_context(|| format!("{}: no 'pve' metadata: not written by pve encode", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{}: 'pve' metadata is not JSON", path.display()))
+}
+
 pub struct EncodeReport {
     pub frames: usize,
     pub seconds: f64,

@@ -6,7 +6,8 @@
 //! - rewards are rescaled to be non-positive (`reward - 1` per control step, so 0 is the best a
 //!   step can do) and nothing is discounted (`discount = 1`): Q(s, a) estimates the sum of the
 //!   rescaled rewards still to come in the episode, and the last transition of an episode is
-//!   terminal (its target is its own reward);
+//!   terminal (its target is its own reward). The state holds no time, so near the horizon
+//!   this is an approximation any undiscounted NFQ on a fixed horizon makes;
 //! - growing batch: every epoch collects episodes with the greedy policy plus epsilon-random
 //!   exploration, adds their transitions to one batch, then runs `iterations` Q-iterations
 //!   (targets from the current network, then `fit_epochs` full-batch Rprop epochs, warm-started
@@ -120,12 +121,13 @@ impl NfqConfig {
     pub fn validate(&self) -> Result<()> {
         ensure!(self.trials >= 1 && self.epochs >= 1, "nfq.trials and nfq.epochs must be at least 1");
         ensure!(!self.sources.is_empty(), "nfq.sources is empty: expected some of {}", SOURCES.join(", "));
-        for s in &self.sources {
+        for (i, s) in self.sources.iter().enumerate() {
             ensure!(
                 SOURCES.contains(&s.as_str()),
                 "nfq.sources: unknown source '{s}', expected one of {}",
                 SOURCES.join(", ")
             );
+            ensure!(!self.sources[..i].contains(s), "nfq.sources: '{s}' is listed twice");
         }
         ensure!(self.action_repeat != Some(0), "nfq.action_repeat must be at least 1");
         if let (Some(h), Some(r)) = (self.horizon, self.action_repeat) {

@@ -78,8 +78,9 @@ impl Stage {
         }
     }
 
-    /// Output files no dependant reads: left out of the fingerprint dependants record, so
-    /// a retraining that reproduces the model does not rerun what follows.
+    /// Output files left out of the fingerprint dependants record: they carry wall times, so
+    /// a rerun that reproduces the results (the model, the Q-networks) does not rerun what
+    /// follows. (Viz reads some of them; its code hash covers the code that writes them.)
     pub fn fingerprint_skips(self) -> &'static [&'static str] {
         match self {
             Stage::Train => &[crate::train::LOG],

@@ -67,10 +67,10 @@ fn render(
     crate::inspect::write_png(path, W as usize, H as usize, &buf)
 }
 
-fn range(values: impl Iterator<Item = f64>) -> Result<(f64, f64)> {
+fn range(path: &Path, values: impl Iterator<Item = f64>) -> Result<(f64, f64)> {
     let (lo, hi) = values.filter(|v| v.is_finite()).fold((f64::MAX, f64::MIN), |(a, b), v| (a.min(v), b.max(v)));
     if lo > hi {
-        bail!("nothing finite to plot");
+        bail!("{}: nothing finite to plot", path.display());
     }
     let pad = if hi > lo { 0.05 * (hi - lo) } else { 0.5 * lo.abs().max(1.0) };
     Ok((lo - pad, hi + pad))
@@ -118,8 +118,9 @@ pub struct Band {
 /// The paper's learning-curve figure: per series a mean line, an inner band and a lighter
 /// outer band.
 pub fn bands(path: &Path, title: &str, x_desc: &str, y_desc: &str, series: &[Band]) -> Result<()> {
-    let (x0, x1) = range(series.iter().flat_map(|b| b.x.iter().copied()))?;
-    let (y0, y1) = range(series.iter().flat_map(|b| b.outer.iter().flat_map(|&(a, c)| [a, c]).chain(b.mean.clone())))?;
+    let (x0, x1) = range(path, series.iter().flat_map(|b| b.x.iter().copied()))?;
+    let (y0, y1) =
+        range(path, series.iter().flat_map(|b| b.outer.iter().flat_map(|&(a, c)| [a, c]).chain(b.mean.clone())))?;
     render(path, |root| {
         let mut chart = chart(&root, title, (x0, x1), (y0, y1), (x_desc, y_desc))?;
         for (i, b) in series.iter().enumerate() {
@@ -154,8 +155,8 @@ pub struct Line {
 
 /// Line plot of several series (NaN points are skipped).
 pub fn lines(path: &Path, title: &str, x_desc: &str, y_desc: &str, series: &[Line]) -> Result<()> {
-    let (x0, x1) = range(series.iter().flat_map(|l| l.points.iter().map(|p| p.0)))?;
-    let (y0, y1) = range(series.iter().flat_map(|l| l.points.iter().map(|p| p.1)))?;
+    let (x0, x1) = range(path, series.iter().flat_map(|l| l.points.iter().map(|p| p.0)))?;
+    let (y0, y1) = range(path, series.iter().flat_map(|l| l.points.iter().map(|p| p.1)))?;
     render(path, |root| {
         let mut chart = chart(&root, title, (x0, x1), (y0, y1), (x_desc, y_desc))?;
         for (i, l) in series.iter().enumerate() {
@@ -190,8 +191,8 @@ pub fn scatter(
             .chain(overlay_points.iter().copied())
             .chain(segments.iter().flat_map(|&(a, b)| [a, b]))
     };
-    let (x0, x1) = range(all().map(|p| p.0))?;
-    let (y0, y1) = range(all().map(|p| p.1))?;
+    let (x0, x1) = range(path, all().map(|p| p.0))?;
+    let (y0, y1) = range(path, all().map(|p| p.1))?;
     render(path, |root| {
         let mut chart = chart(&root, title, (x0, x1), (y0, y1), axes)?;
         chart.draw_series(points.iter().map(|&(x, y, c)| Circle::new((x, y), 2, c.filled()))).map_err(err)?;

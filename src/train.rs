@@ -166,6 +166,10 @@ impl TrainConfig {
             "train.*_every must be >= 1"
         );
         ensure!(self.eval_every % self.log_every == 0, "train.eval_every must be a multiple of train.log_every");
+        ensure!(
+            self.snapshot_every == 0 || self.snapshot_frames >= 2,
+            "train.snapshot_frames must be at least 2 (a PCA of the snapshot), or set train.snapshot_every = 0"
+        );
         for (name, c) in [("phase1", &self.phase1), ("phase2", &self.phase2)] {
             ensure!(
                 c.min_steps <= c.max_steps && c.max_steps >= 1,

@@ -97,7 +97,8 @@ fn jacobi_eigen(mut a: Vec<f64>, d: usize) -> (Vec<f64>, Vec<f64>) {
             .flat_map(|i| (0..d).filter(move |&j| j != i).map(move |j| (i, j)))
             .map(|(i, j)| a[i * d + j].powi(2))
             .sum();
-        if off < 1e-30 {
+        let scale: f64 = (0..d).map(|i| a[i * d + i].powi(2)).sum();
+        if off <= 1e-30 * scale.max(1e-300) {
             break;
         }
         for p in 0..d {
@@ -209,7 +210,8 @@ pub fn viz(inp: &VizInputs, out: &Path) -> Result<VizReport> {
         // One episode stepped along `step`.
         for (t, &i) in rows.iter().enumerate() {
             rec.set_time_sequence("step", t as i64);
-            rec.log("camera", &rerun::Image::from_rgb24(ep.image(t).to_vec(), [ep.size as u32, ep.size as u32]))?;
+            let image = ep.image(test.step[i] as usize).to_vec();
+            rec.log("camera", &rerun::Image::from_rgb24(image, [ep.size as u32, ep.size as u32]))?;
             let pts: Vec<[f32; 3]> = rows[..=t].iter().map(|&j| f32x3(proj[j])).collect();
             rec.log(
                 "states/sequence",
@@ -228,6 +230,7 @@ pub fn viz(inp: &VizInputs, out: &Path) -> Result<VizReport> {
         }
         rec.reset_time();
         snapshots = log_training(&rec, inp.train)?;
+        rec.reset_time();
         if let Some(nfq) = inp.nfq {
             log_nfq(&rec, nfq)?;
         }

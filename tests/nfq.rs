@@ -94,11 +94,13 @@ fn targets_are_reward_plus_best_next_q_clamped() {
         Transition { state: vec![0.0, 0.0], action: 0, rescaled: -0.5, next: next.clone(), terminal: false },
         Transition { state: vec![0.0, 0.0], action: 1, rescaled: -0.5, next: next.clone(), terminal: true },
         Transition { state: vec![0.0, 0.0], action: 2, rescaled: -20.0, next: next.clone(), terminal: false },
+        Transition { state: vec![0.0, 0.0], action: 2, rescaled: 0.5, next: next.clone(), terminal: true },
     ];
     let t = nfq::targets(&q, &batch, 1.0, 10.0).unwrap();
     assert!((t[0] - (-0.5 + best).clamp(-10.0, 0.0)).abs() < 1e-6, "{t:?} vs best next {best}");
     assert_eq!(t[1], -0.5, "terminal: no future");
     assert_eq!(t[2], -10.0, "clamped to -max_cost");
+    assert_eq!(t[3], 0.0, "clamped to 0: no return is positive");
     let t_disc = nfq::targets(&q, &batch[..1], 0.5, 10.0).unwrap();
     assert!((t_disc[0] - (-0.5 + 0.5 * best).clamp(-10.0, 0.0)).abs() < 1e-6);
 }
@@ -127,6 +129,24 @@ fn fit_reduces_the_error_on_the_taken_actions_only() {
     nfq::fit(&q, &batch, &targets, 200).unwrap();
     let after = err(&q);
     assert!(after < 0.05 * before && after < 0.01, "squared error {before} -> {after}");
+
+    // Only the taken actions' outputs are fitted: with every transition on action 0, the
+    // output weights and biases of actions 1 and 2 do not move (the hidden layers do).
+    let q = QNet::new(2, 16, 2, 3, 1.0, 5).unwrap();
+    let on0: Vec<Transition> = batch.iter().map(|t| Transition { action: 0, ..t.clone() }).collect();
+    let out = |q: &QNet| -> (Vec<Vec<f32>>, Vec<f32>) {
+        (q.params[4].1.as_tensor().to_vec2::<f32>().unwrap(), q.params[5].1.as_tensor().to_vec1::<f32>().unwrap())
+    };
+    let hidden = |q: &QNet| q.params[0].1.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let (w0, b0, h0) = (out(&q).0, out(&q).1, hidden(&q));
+    nfq::fit(&q, &on0, &targets, 20).unwrap();
+    let (w1, b1) = out(&q);
+    for r in 0..16 {
+        assert_ne!(w0[r][0], w1[r][0], "action 0's weights are fitted");
+        assert_eq!((w0[r][1], w0[r][2]), (w1[r][1], w1[r][2]), "actions 1, 2 were not taken");
+    }
+    assert_eq!((b0[1], b0[2]), (b1[1], b1[2]));
+    assert_ne!(h0, hidden(&q));
 }
 
 #[test]
@@ -145,6 +165,8 @@ fn bad_nfq_settings_are_named() {
     let bad = NfqConfig { sources: vec!["pixels".into()], ..Default::default() };
     let e = bad.validate().unwrap_err().to_string();
     assert!(e.contains("nfq.sources") && e.contains("pixels"), "{e}");
+    let bad = NfqConfig { sources: vec!["random".into(), "random".into()], ..Default::default() };
+    assert!(bad.validate().unwrap_err().to_string().contains("listed twice"));
     let bad = NfqConfig { epsilon: 1.5, ..Default::default() };
     assert!(bad.validate().unwrap_err().to_string().contains("nfq.epsilon"));
     let bad = NfqConfig { horizon: Some(2), action_repeat: Some(4), ..Default::default() };
@@ -153,4 +175,60 @@ fn bad_nfq_settings_are_named() {
     let ok = NfqConfig { action_repeat: Some(2), ..Default::default() }.resolve(Task::Pendulum);
     ok.validate().unwrap();
     assert_eq!((ok.horizon, ok.action_repeat), (Some(100), Some(2)));
+}
+
+/// The environment's state is [s_p; s_v] with s_v = alpha (s_p(t) - s_p(t-1)) from frames one
+/// control step apart, for any action repeat: checked against frames rendered by hand.
+#[test]
+fn the_control_state_is_position_and_alpha_times_the_last_step() {
+    use pve::control::{TaskEnv, View};
+    use pve::encoder::{Encoder, EncoderShape};
+    use pve::sim::Simulator;
+    let enc = Encoder::new(
+        EncoderShape { image_size: 16, state_dim: 3 },
+        7,
+        candle_core::DType::F32,
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
+    let phi = |frames: &[u8]| -> Vec<f32> {
+        let n = frames.len() / (16 * 16 * 3);
+        let px: Vec<f32> = frames.iter().map(|&p| p as f32 / 255.0).collect();
+        let x = candle_core::Tensor::from_vec(px, (n, 16, 16, 3), &candle_core::Device::Cpu).unwrap();
+        enc.forward(&x).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    };
+    let alpha = 10.0;
+    let task = Task::Pendulum;
+    for repeat in [1usize, 4] {
+        let cfg = NfqConfig { action_repeat: Some(repeat), horizon: Some(8 * repeat), ..Default::default() };
+        let mut sim = Simulator::with_camera(task, "front", 16).unwrap();
+        let stats = (vec![0.0; 6], vec![1.0; 6]);
+        let mut env = TaskEnv::new(&mut sim, View::Encoder { enc: &enc, alpha }, &cfg, stats);
+        let s0 = env.reset().unwrap();
+        let o1 = env.step(2).unwrap(); // +1 torque
+        let o2 = env.step(0).unwrap(); // -1 torque
+
+        // The same by hand: every control step rendered.
+        let mut by_hand = Simulator::with_camera(task, "front", 16).unwrap();
+        let (qpos, qvel) = task.control_start();
+        by_hand.reset(&qpos, &qvel);
+        let mut frames = Vec::new();
+        by_hand.render_into(&mut frames).unwrap();
+        for a in [[1.0], [-1.0]] {
+            for _ in 0..repeat {
+                by_hand.step(&a);
+                by_hand.render_into(&mut frames).unwrap();
+            }
+        }
+        let sp = phi(&frames); // one state per control step
+        let at = |t: usize| &sp[t * 3..(t + 1) * 3];
+        let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-4);
+        assert!(close(&s0[..3], at(0)) && s0[3..].iter().all(|&v| v == 0.0), "repeat {repeat}: start {s0:?}");
+        for (o, t) in [(&o1, repeat), (&o2, 2 * repeat)] {
+            let v: Vec<f32> = at(t).iter().zip(at(t - 1)).map(|(a, b)| alpha as f32 * (a - b)).collect();
+            assert!(close(&o.state[..3], at(t)), "repeat {repeat}: s_p at step {t}");
+            assert!(close(&o.state[3..], &v), "repeat {repeat}: s_v at step {t}: {:?} vs {v:?}", &o.state[3..]);
+        }
+        assert!(o1.reward > 0.0 && o1.rescaled == o1.reward - repeat as f64);
+    }
 }

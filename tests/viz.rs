@@ -38,6 +38,33 @@ fn pca_matches_a_hand_computed_projection() {
         assert!((a - b).abs() < 1e-9, "{:?}", pca.variance);
     }
     assert_eq!(pca.project(&[12.0, 10.0, 10.0]), [0.0, 2.0, 0.0]);
+
+    // Correlated 5-D data: every component is a unit eigenvector of the sample covariance,
+    // orthogonal to the others, with its variance as eigenvalue, largest first.
+    let d = 5;
+    let x: Vec<f64> = (0..40)
+        .flat_map(|i| {
+            let (a, b, c) = ((i as f64 * 0.7).sin(), (i as f64 * 1.3).cos(), ((i * i) % 7) as f64 / 7.0);
+            [a + 0.5 * b, 2.0 * a - c, b + 0.1 * c, a * b, c - 0.3 * a]
+        })
+        .collect();
+    let pca = Pca::fit(&x, d).unwrap();
+    let n = (x.len() / d) as f64;
+    let mean: Vec<f64> = (0..d).map(|j| x.chunks(d).map(|r| r[j]).sum::<f64>() / n).collect();
+    let cov = |i: usize, j: usize| x.chunks(d).map(|r| (r[i] - mean[i]) * (r[j] - mean[j])).sum::<f64>() / (n - 1.0);
+    for (c, lambda) in pca.components.iter().zip(&pca.variance) {
+        for i in 0..d {
+            let av: f64 = (0..d).map(|j| cov(i, j) * c[j]).sum();
+            assert!((av - lambda * c[i]).abs() < 1e-9, "not an eigenvector: {av} vs {}", lambda * c[i]);
+        }
+    }
+    for (i, a) in pca.components.iter().enumerate() {
+        for (j, b) in pca.components.iter().enumerate() {
+            let dot: f64 = a.iter().zip(b).map(|(x, y)| x * y).sum();
+            assert!((dot - if i == j { 1.0 } else { 0.0 }).abs() < 1e-9, "components {i}, {j}: {dot}");
+        }
+    }
+    assert!(pca.variance.windows(2).all(|w| w[0] >= w[1]), "{:?}", pca.variance);
 }
 
 /// Runs the smoke pipeline once into a temporary root.
