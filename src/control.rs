@@ -29,6 +29,7 @@ use crate::task::Task;
 pub const CURVES: &str = "curves.parquet";
 pub const CURVES_PNG: &str = "curves.png";
 pub const SUMMARY: &str = "summary.md";
+pub const EPOCHS: &str = "epochs.parquet";
 pub const QNETS: &str = "q_networks.safetensors";
 
 /// How an environment turns the simulator's state into NFQ's input.
@@ -331,6 +332,7 @@ pub fn nfq(
     .to_string();
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     write_curves(&out.join(CURVES), &rows, &[("pve".into(), metadata.clone())])?;
+    write_epochs(&out.join(EPOCHS), &rows, &cfg, &[("pve".into(), metadata.clone())])?;
     let mut qmeta = HashMap::from([("pve".to_string(), metadata)]);
     let repeat = cfg.action_repeat.unwrap_or(1);
     qmeta.insert("scale".into(), (cfg.horizon.unwrap_or(0) / repeat * repeat).to_string());
@@ -438,6 +440,29 @@ pub fn write_curves(path: &Path, rows: &[CurveRow], metadata: &[(String, String)
         ("fit_loss", Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.result.loss)))),
         ("seconds", Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.result.seconds)))),
         ("fit_seconds", Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.result.fit_seconds)))),
+    ];
+    crate::dataset::write_parquet(path, &RecordBatch::try_from_iter(cols)?, metadata)
+}
+
+/// Per source and epoch the curve's summary over trials: mean, standard error, min, max.
+pub fn write_epochs(path: &Path, rows: &[CurveRow], cfg: &NfqConfig, metadata: &[(String, String)]) -> Result<()> {
+    let mut out: Vec<(&str, usize, Vec<f64>)> = Vec::new();
+    for s in &cfg.sources {
+        for (e, v) in per_epoch(rows, s, cfg.epochs).into_iter().enumerate() {
+            out.push((s.as_str(), e, v));
+        }
+    }
+    let stat = |f: &dyn Fn(&[f64]) -> f64| -> ArrayRef {
+        Arc::new(Float64Array::from_iter_values(out.iter().map(|(_, _, v)| f(v))))
+    };
+    let cols: Vec<(&str, ArrayRef)> = vec![
+        ("source", Arc::new(StringArray::from_iter_values(out.iter().map(|o| o.0)))),
+        ("epoch", Arc::new(UInt32Array::from_iter_values(out.iter().map(|o| o.1 as u32)))),
+        ("trials", Arc::new(UInt32Array::from_iter_values(out.iter().map(|o| o.2.len() as u32)))),
+        ("mean", stat(&|v| mean(v))),
+        ("stderr", stat(&|v| stderr(v))),
+        ("min", stat(&|v| v.iter().copied().fold(f64::INFINITY, f64::min))),
+        ("max", stat(&|v| v.iter().copied().fold(f64::NEG_INFINITY, f64::max))),
     ];
     crate::dataset::write_parquet(path, &RecordBatch::try_from_iter(cols)?, metadata)
 }

@@ -102,6 +102,26 @@ fn smoke_pipeline_writes_nfq_curves_and_a_verified_recording() {
     assert_eq!((rows.len(), keys.len()), (n, n));
     let horizon = p.nfq.horizon.unwrap() as f64;
     assert!(rows.iter().all(|r| (0.0..=horizon).contains(&r.result.ret)), "returns outside [0, horizon]");
+    // epochs.parquet: per (source, epoch) the mean, standard error, min and max over trials.
+    let out = Command::new(common::python())
+        .arg("-c")
+        .arg(
+            "import sys, polars as pl\n\
+             c = pl.read_parquet(sys.argv[1]); e = pl.read_parquet(sys.argv[2])\n\
+             g = c.group_by(['source', 'epoch']).agg(pl.col('return').mean().alias('m'), pl.col('return').min().alias('lo'), pl.col('return').max().alias('hi'), pl.col('return').std().alias('sd'), pl.len().alias('n'))\n\
+             j = e.join(g, on=['source', 'epoch'])\n\
+             assert j.height == e.height == g.height, (j.height, e.height, g.height)\n\
+             assert ((j['mean'] - j['m']).abs() < 1e-9).all() and (j['min'] == j['lo']).all() and (j['max'] == j['hi']).all()\n\
+             assert ((j['stderr'] - j['sd'] / j['n'].cast(pl.Float64).sqrt()).abs() < 1e-9).all()\n\
+             print(e.height)",
+        )
+        .arg(dir.join("nfq/curves.parquet"))
+        .arg(dir.join("nfq/epochs.parquet"))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "epochs.parquet check failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    let n_epochs: usize = String::from_utf8_lossy(&out.stdout).trim().parse().unwrap();
+    assert_eq!(n_epochs, p.nfq.sources.len() * p.nfq.epochs);
     for f in ["curves.png", "summary.md", "q_networks.safetensors"] {
         assert!(dir.join("nfq").join(f).exists(), "nfq/{f} missing");
     }
