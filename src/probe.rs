@@ -280,12 +280,12 @@ pub struct ProbeReport {
 /// `pve probe`: reads `encode/` tables, writes `metrics.parquet` and `report.md` into `out`.
 pub fn probe(encode_dir: &Path, out: &Path, cfg: &ProbeConfig) -> Result<ProbeReport> {
     cfg.validate()?;
-    let meta = read_meta(&encode_dir.join("trained_train.parquet"))?;
+    let meta = encode::read_metadata(&encode_dir.join("trained_train.parquet"))?;
     // All four tables must come from one encode run (one model).
     for name in encode::ENCODERS {
         for split in encode::SPLITS {
             let path = encode_dir.join(format!("{name}_{split}.parquet"));
-            let m = read_meta(&path)?;
+            let m = encode::read_metadata(&path)?;
             ensure!(
                 m["model_sha256"] == meta["model_sha256"] && m["task"] == meta["task"],
                 "{} was encoded with another model than trained_train.parquet: rerun encode",
@@ -336,20 +336,6 @@ pub fn probe(encode_dir: &Path, out: &Path, cfg: &ProbeConfig) -> Result<ProbeRe
     let markdown = report(task, &camera, &targets, &results, cfg);
     crate::mcap_file::write_bytes(&out.join("report.md"), &markdown)?;
     Ok(ProbeReport { results, targets, markdown })
-}
-
-fn read_meta(path: &Path) -> Result<serde_json::Value> {
-    let file = std::fs::File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
-    let reader = parquet::file::reader::SerializedFileReader::new(file)
-        .with_context(|| format!("{}: not Parquet", path.display()))?;
-    use parquet::file::reader::FileReader;
-    let kv = reader.metadata().file_metadata().key_value_metadata().cloned().unwrap_or_default();
-    let text = kv
-        .iter()
-        .find(|k| k.key == "pve")
-        .and_then(|k| k.value.clone())
-        .with_context(|| format!("{}: no pve metadata", path.display()))?;
-    Ok(serde_json::from_str(&text)?)
 }
 
 fn report(task: Task, camera: &str, targets: &[String], results: &[ProbeResult], cfg: &ProbeConfig) -> String {
