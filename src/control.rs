@@ -56,8 +56,7 @@ impl<'a> TaskEnv<'a> {
     /// `stats`: per-dimension mean and std of the source's states (standardisation).
     pub fn new(sim: &'a mut Simulator, view: View<'a>, cfg: &NfqConfig, stats: (Vec<f32>, Vec<f32>)) -> TaskEnv<'a> {
         let task = sim.task();
-        let repeat = cfg.action_repeat.unwrap_or(task.action_repeat());
-        let decisions = cfg.horizon.unwrap_or(task.control_horizon()) / repeat;
+        let (decisions, repeat) = cfg.decisions(task);
         TaskEnv {
             sim,
             view,
@@ -122,11 +121,10 @@ impl Env for TaskEnv<'_> {
     }
 
     fn step(&mut self, action: usize) -> Result<Outcome> {
-        let a = self.actions[action].clone();
         let mut reward = 0.0;
         let render = matches!(self.view, View::Encoder { .. });
         for i in 0..self.repeat {
-            self.sim.step(&a);
+            self.sim.step(&self.actions[action]);
             reward += self.task.reward(self.sim.qpos(), self.sim.qvel());
             // Only the last two frames of the decision make its state.
             if render && i + 2 >= self.repeat {
@@ -334,8 +332,8 @@ pub fn nfq(
     write_curves(&out.join(CURVES), &rows, &[("pve".into(), metadata.clone())])?;
     write_epochs(&out.join(EPOCHS), &rows, &cfg, &[("pve".into(), metadata.clone())])?;
     let mut qmeta = HashMap::from([("pve".to_string(), metadata)]);
-    let repeat = cfg.action_repeat.unwrap_or(1);
-    qmeta.insert("scale".into(), (cfg.horizon.unwrap_or(0) / repeat * repeat).to_string());
+    let (decisions, repeat) = cfg.decisions(task);
+    qmeta.insert("scale".into(), (decisions * repeat).to_string());
     crate::encoder::save_safetensors(&out.join(QNETS), &qnets, qmeta)?;
     plot_curves(&out.join(CURVES_PNG), &format!("NFQ on {task} ({camera} camera)"), &rows, &cfg)?;
     crate::mcap_file::write_bytes(&out.join(SUMMARY), &markdown)?;
@@ -349,6 +347,27 @@ pub fn per_epoch(rows: &[CurveRow], source: &str, epochs: usize) -> Vec<Vec<f64>
         out[r.result.epoch].push(r.result.ret);
     }
     out
+}
+
+/// A curve's summary over trials at one epoch.
+pub struct EpochStats {
+    pub trials: usize,
+    pub mean: f64,
+    pub stderr: f64,
+    pub min: f64,
+    pub max: f64,
+}
+
+/// Per source (in `cfg.sources` order) and epoch: mean, standard error, min and max over trials.
+pub fn epoch_stats(rows: &[CurveRow], cfg: &NfqConfig) -> Vec<(String, Vec<EpochStats>)> {
+    let stats = |v: Vec<f64>| EpochStats {
+        trials: v.len(),
+        mean: mean(&v),
+        stderr: stderr(&v),
+        min: v.iter().copied().fold(f64::INFINITY, f64::min),
+        max: v.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+    };
+    cfg.sources.iter().map(|s| (s.clone(), per_epoch(rows, s, cfg.epochs).into_iter().map(stats).collect())).collect()
 }
 
 fn mean(v: &[f64]) -> f64 {
@@ -401,8 +420,8 @@ pub fn summarise(rows: &[CurveRow], cfg: &NfqConfig) -> Vec<SourceSummary> {
 }
 
 fn report_markdown(task: Task, camera: &str, cfg: &NfqConfig, summary: &[SourceSummary]) -> String {
-    let repeat = cfg.action_repeat.unwrap_or(1);
-    let h = cfg.horizon.unwrap_or(0) / repeat * repeat;
+    let (decisions, repeat) = cfg.decisions(task);
+    let h = decisions * repeat;
     let mut s = format!(
         "# NFQ on {task} ({camera} camera)\n\n{} trials x {} epochs per source; greedy return = sum of the task's \
          reward over {h} control steps (best possible {h}); final = mean of the last {} epochs.\n\n\
@@ -444,25 +463,22 @@ pub fn write_curves(path: &Path, rows: &[CurveRow], metadata: &[(String, String)
     crate::dataset::write_parquet(path, &RecordBatch::try_from_iter(cols)?, metadata)
 }
 
-/// Per source and epoch the curve's summary over trials: mean, standard error, min, max.
+/// `epochs.parquet`: [`epoch_stats`] as a table.
 pub fn write_epochs(path: &Path, rows: &[CurveRow], cfg: &NfqConfig, metadata: &[(String, String)]) -> Result<()> {
-    let mut out: Vec<(&str, usize, Vec<f64>)> = Vec::new();
-    for s in &cfg.sources {
-        for (e, v) in per_epoch(rows, s, cfg.epochs).into_iter().enumerate() {
-            out.push((s.as_str(), e, v));
-        }
-    }
-    let stat = |f: &dyn Fn(&[f64]) -> f64| -> ArrayRef {
-        Arc::new(Float64Array::from_iter_values(out.iter().map(|(_, _, v)| f(v))))
+    let stats = epoch_stats(rows, cfg);
+    let flat: Vec<(&str, usize, &EpochStats)> =
+        stats.iter().flat_map(|(s, v)| v.iter().enumerate().map(move |(e, x)| (s.as_str(), e, x))).collect();
+    let f64s = |f: &dyn Fn(&EpochStats) -> f64| -> ArrayRef {
+        Arc::new(Float64Array::from_iter_values(flat.iter().map(|o| f(o.2))))
     };
     let cols: Vec<(&str, ArrayRef)> = vec![
-        ("source", Arc::new(StringArray::from_iter_values(out.iter().map(|o| o.0)))),
-        ("epoch", Arc::new(UInt32Array::from_iter_values(out.iter().map(|o| o.1 as u32)))),
-        ("trials", Arc::new(UInt32Array::from_iter_values(out.iter().map(|o| o.2.len() as u32)))),
-        ("mean", stat(&|v| mean(v))),
-        ("stderr", stat(&|v| stderr(v))),
-        ("min", stat(&|v| v.iter().copied().fold(f64::INFINITY, f64::min))),
-        ("max", stat(&|v| v.iter().copied().fold(f64::NEG_INFINITY, f64::max))),
+        ("source", Arc::new(StringArray::from_iter_values(flat.iter().map(|o| o.0)))),
+        ("epoch", Arc::new(UInt32Array::from_iter_values(flat.iter().map(|o| o.1 as u32)))),
+        ("trials", Arc::new(UInt32Array::from_iter_values(flat.iter().map(|o| o.2.trials as u32)))),
+        ("mean", f64s(&|x| x.mean)),
+        ("stderr", f64s(&|x| x.stderr)),
+        ("min", f64s(&|x| x.min)),
+        ("max", f64s(&|x| x.max)),
     ];
     crate::dataset::write_parquet(path, &RecordBatch::try_from_iter(cols)?, metadata)
 }
@@ -519,21 +535,14 @@ pub fn read_curves(path: &Path) -> Result<Vec<CurveRow>> {
 
 /// The paper's learning-curve figure: mean, standard-error band and min-max band per source.
 pub fn plot_curves(path: &Path, title: &str, rows: &[CurveRow], cfg: &NfqConfig) -> Result<()> {
-    let bands: Vec<crate::plot::Band> = cfg
-        .sources
-        .iter()
-        .map(|s| {
-            let per = per_epoch(rows, s, cfg.epochs);
-            crate::plot::Band {
-                name: s.replace('_', " "),
-                x: (0..cfg.epochs).map(|e| e as f64).collect(),
-                mean: per.iter().map(|v| mean(v)).collect(),
-                inner: per.iter().map(|v| (mean(v) - stderr(v), mean(v) + stderr(v))).collect(),
-                outer: per
-                    .iter()
-                    .map(|v| v.iter().fold((f64::MAX, f64::MIN), |(a, b), &x| (a.min(x), b.max(x))))
-                    .collect(),
-            }
+    let bands: Vec<crate::plot::Band> = epoch_stats(rows, cfg)
+        .into_iter()
+        .map(|(s, v)| crate::plot::Band {
+            name: s.replace('_', " "),
+            x: (0..v.len()).map(|e| e as f64).collect(),
+            mean: v.iter().map(|x| x.mean).collect(),
+            inner: v.iter().map(|x| (x.mean - x.stderr, x.mean + x.stderr)).collect(),
+            outer: v.iter().map(|x| (x.min, x.max)).collect(),
         })
         .collect();
     crate::plot::bands(path, title, "epoch", "greedy return", &bands)

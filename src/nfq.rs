@@ -118,6 +118,12 @@ impl NfqConfig {
         self
     }
 
+    /// Decisions per episode and control steps per decision (task defaults where unset).
+    pub fn decisions(&self, task: crate::task::Task) -> (usize, usize) {
+        let repeat = self.action_repeat.unwrap_or(task.action_repeat());
+        (self.horizon.unwrap_or(task.control_horizon()) / repeat, repeat)
+    }
+
     pub fn validate(&self) -> Result<()> {
         ensure!(self.trials >= 1 && self.epochs >= 1, "nfq.trials and nfq.epochs must be at least 1");
         ensure!(!self.sources.is_empty(), "nfq.sources is empty: expected some of {}", SOURCES.join(", "));
@@ -303,7 +309,7 @@ pub struct EpochResult {
 }
 
 /// Runs one episode; with `epsilon` > 0 some actions are random. Returns the transitions and
-/// the episode's return and length.
+/// the episode's return.
 pub fn episode(env: &mut dyn Env, q: &QNet, epsilon: f64, rng: &mut ChaCha8Rng) -> Result<(Vec<Transition>, f64)> {
     let mut s = env.reset()?;
     let mut out = Vec::with_capacity(env.horizon());

@@ -169,9 +169,14 @@ pub fn viz(inp: &VizInputs, out: &Path) -> Result<VizReport> {
     let norm_reward = |r: f64| if rmax > rmin { (r - rmin) / (rmax - rmin) } else { 0.5 };
     let proj: Vec<[f64; 3]> = test.p.chunks(k).map(|r| pca.project(&as_f64(r))).collect();
 
-    let (_, model_meta) =
-        crate::encoder::Encoder::load(&inp.train.join(crate::train::MODEL), &candle_core::Device::Cpu)?;
-    let alpha: f64 = model_meta.get("alpha").and_then(|a| a.parse().ok()).context("model metadata lacks 'alpha'")?;
+    // The encoder's alpha and hash, as encode recorded them with the states.
+    let test_table = inp.encoded.join("trained_test.parquet");
+    let meta = encode::read_metadata(&test_table)?;
+    let alpha = meta["alpha"].as_f64().with_context(|| format!("{}: metadata lacks 'alpha'", test_table.display()))?;
+    let model_hash = meta["model_sha256"]
+        .as_str()
+        .with_context(|| format!("{}: metadata lacks 'model_sha256'", test_table.display()))?
+        .to_string();
     let ds = Dataset::open(inp.test_data)?;
     let info = &ds.info.collect;
     let episodes = ds.read_all()?;
@@ -181,11 +186,17 @@ pub fn viz(inp: &VizInputs, out: &Path) -> Result<VizReport> {
     let rows: Vec<usize> = (0..test.len()).filter(|&i| test.episode[i] == ep.id).collect();
     ensure!(!rows.is_empty(), "test episode {} is not in the encode table", ep.id);
 
+    // The episode's velocity states in the PCA projection, at one control step's length.
+    let velocity: Vec<Option<[f64; 3]>> = rows
+        .iter()
+        .map(|&i| {
+            let v = &test.v[i * k..(i + 1) * k];
+            v.iter()
+                .all(|x| x.is_finite())
+                .then(|| pca.project_vector(&v.iter().map(|&x| x as f64 / alpha.max(1e-12)).collect::<Vec<_>>()))
+        })
+        .collect();
     let rrd = out.join(RECORDING);
-    let model_hash = {
-        use sha2::Digest;
-        format!("{:x}", sha2::Sha256::digest(std::fs::read(inp.train.join(crate::train::MODEL))?))
-    };
     let mut snapshots = 0;
     crate::mcap_file::write_atomically(&rrd, |tmp| {
         let rec = rerun::RecordingStreamBuilder::new("pve").save(tmp)?;
@@ -212,14 +223,9 @@ pub fn viz(inp: &VizInputs, out: &Path) -> Result<VizReport> {
             rec.set_time_sequence("step", t as i64);
             let image = ep.image(test.step[i] as usize).to_vec();
             rec.log("camera", &rerun::Image::from_rgb24(image, [ep.size as u32, ep.size as u32]))?;
-            let pts: Vec<[f32; 3]> = rows[..=t].iter().map(|&j| f32x3(proj[j])).collect();
-            rec.log(
-                "states/sequence",
-                &rerun::Points3D::new(pts.clone()).with_colors([rerun::Color::from_rgb(0, 0, 0)]),
-            )?;
-            let v = &test.v[i * k..(i + 1) * k];
-            if v.iter().all(|x| x.is_finite()) {
-                let dv = pca.project_vector(&v.iter().map(|&x| x as f64 / alpha.max(1e-12)).collect::<Vec<_>>());
+            let pts = rows[..=t].iter().map(|&j| f32x3(proj[j]));
+            rec.log("states/sequence", &rerun::Points3D::new(pts).with_colors([rerun::Color::from_rgb(0, 0, 0)]))?;
+            if let Some(dv) = velocity[t] {
                 rec.log(
                     "states/sequence/velocity",
                     &rerun::Arrows3D::from_vectors([f32x3(dv)])
@@ -267,13 +273,8 @@ pub fn viz(inp: &VizInputs, out: &Path) -> Result<VizReport> {
     let seq: Vec<(f64, f64)> = rows.iter().map(|&i| (proj[i][0], proj[i][1])).collect();
     let segments: Vec<((f64, f64), (f64, f64))> = rows
         .iter()
-        .filter_map(|&i| {
-            let v = &test.v[i * k..(i + 1) * k];
-            v.iter().all(|x| x.is_finite()).then(|| {
-                let dv = pca.project_vector(&v.iter().map(|&x| x as f64 / alpha.max(1e-12)).collect::<Vec<_>>());
-                ((proj[i][0], proj[i][1]), (proj[i][0] + dv[0], proj[i][1] + dv[1]))
-            })
-        })
+        .zip(&velocity)
+        .filter_map(|(&i, dv)| dv.map(|dv| ((proj[i][0], proj[i][1]), (proj[i][0] + dv[0], proj[i][1] + dv[1]))))
         .collect();
     plot::scatter(
         &out.join("sequence.png"),
