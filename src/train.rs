@@ -678,7 +678,10 @@ impl Trainer {
             self.enc.shape.image_size
         );
         let start = Instant::now() - std::time::Duration::from_secs_f64(self.progress.wall_s);
-        let frames = snapshot_frames(data, self.cfg.snapshot_frames, &self.device)?;
+        let frames = match self.cfg.snapshot_every {
+            0 => None,
+            _ => snapshot_frames(data, self.cfg.snapshot_frames, &self.device)?,
+        };
         if self.cfg.snapshot_every > 0 && self.progress.step == 0 && self.progress.snapshots.is_empty() {
             self.snapshot(&frames)?;
         }
