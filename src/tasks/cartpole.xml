@@ -13,7 +13,7 @@
     <texture name="grid" type="2d" builtin="checker" rgb1="0.15 0.25 0.35" rgb2="0.3 0.4 0.5" width="128" height="128"/>
     <material name="grid" texture="grid" texrepeat="1 1" texuniform="true"/>
     <material name="rail" rgba="0.3 0.3 0.3 1"/>
-    <material name="cart" rgba="0.2 0.45 0.85 1"/>
+    <material name="cart" rgba="0.92 0.92 0.92 1"/>
     <material name="pole" rgba="0.95 0.55 0.1 1"/>
     <material name="marker" rgba="0.85 0.85 0.2 1"/>
   </asset>
@@ -28,10 +28,10 @@
     <camera name="moving" pos="0 -2.8 1.2" mode="targetbody" target="cart" fovy="48"/>
     <body name="cart" pos="0 0 1.2">
       <joint name="slider" type="slide" axis="1 0 0" limited="true" range="-1.8 1.8" damping="0.2"/>
-      <geom name="cart" type="box" size="0.2 0.1 0.1" mass="1" material="cart" contype="0" conaffinity="0"/>
+      <geom name="cart" type="box" size="0.25 0.1 0.14" mass="1" material="cart" contype="0" conaffinity="0"/>
       <body name="pole" pos="0 -0.14 0">
         <joint name="hinge" type="hinge" axis="0 1 0" damping="0.005"/>
-        <geom name="pole" type="capsule" fromto="0 0 0 0 0 1" size="0.06" mass="0.1" material="pole" contype="0" conaffinity="0"/>
+        <geom name="pole" type="capsule" fromto="0 0 0 0 0 1" size="0.1" mass="0.1" material="pole" contype="0" conaffinity="0"/>
       </body>
     </body>
   </worldbody>
