@@ -1,20 +1,51 @@
 //! The encoder's convolutions on the CPU, fast, as candle custom ops in NHWC layout with their
-//! own backward: [`conv_stack`] runs all three layers as one op (what the encoder uses: no
-//! autograd bookkeeping between layers, recycled buffers), [`conv_relu`] one layer.
+//! own backward: [`conv_stack`] runs the three conv layers and the first fully connected layer
+//! as one op (what the encoder uses: nothing between the layers passes through autograd, large
+//! buffers are recycled), [`conv_relu`] one layer.
 //!
-//! A layer (conv k x k / stride s + bias + ReLU) is GEMMs over L2-sized chunks: im2col (rows = output pixels, columns =
-//! (ky, kx, c_in)) times the weights reordered to (ky, kx, c_in) x c_out, then bias and ReLU
-//! in place. Backward masks the output gradient by ReLU, gets the weight gradient as GEMMs
-//! (cols^T dz, with im2col recomputed per L2-sized chunk) and the input gradient as GEMMs plus
-//! col2im, skipped for the first layer (the image needs no gradient). Stock candle computes the same
-//! numbers through generic conv2d/conv_transpose2d kernels several times slower; the plain
-//! candle path stays in [`crate::encoder`] as the reference the tests compare against.
+//! Two sets of kernels compute a layer (conv k x k / stride s + bias + ReLU), [`Kernels`]:
+//! - direct AVX-512 kernels ([`direct`]) where the CPU has AVX-512 and the channels come in
+//!   multiples of 16 (every layer of the paper's network but the image's 3 input channels, whose
+//!   gradient is never needed). The stack then runs depth first: each image goes through every
+//!   layer before the next, forward and backward, so activations and the gradients passed down
+//!   stay in cache.
+//! - im2col + GEMM over L2-sized chunks elsewhere: im2col (rows = output pixels, columns =
+//!   (ky, kx, c_in)) times the weights reordered to (ky, kx, c_in) x c_out; backward as GEMMs
+//!   (weights: cols^T dz, im2col recomputed per chunk; input: dz W^T, then col2im).
+//!
+//! Both skip the image's gradient, mask by ReLU from the saved outputs, and split the batch into
+//! a fixed set of groups summed in order, so results do not depend on the thread count. Stock
+//! candle computes the same numbers through generic conv2d/conv_transpose2d kernels ~20x
+//! slower; the plain candle path stays in [`crate::encoder`] as the reference the tests compare
+//! against.
 
 use std::cell::RefCell;
 use std::ops::Range;
 
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Storage, Tensor};
 use rayon::prelude::*;
+
+#[cfg(target_arch = "x86_64")]
+mod direct;
+
+/// Which kernels the ops run on. Both compute the same numbers (summed in other orders).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Kernels {
+    /// The direct AVX-512 kernels for every layer they apply to (an AVX-512 CPU, channels in
+    /// multiples of 16), else im2col + GEMM.
+    #[default]
+    Best,
+    /// im2col + GEMM for every layer: what CPUs without AVX-512 run (tests pin it).
+    Gemm,
+}
+
+/// Whether a layer runs on the direct AVX-512 kernels (else im2col + GEMM).
+fn use_direct(g: &Geometry, input_grad: bool, kernels: Kernels) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    return kernels == Kernels::Best && direct::applies(g, input_grad);
+    #[cfg(not(target_arch = "x86_64"))]
+    return false;
+}
 
 #[derive(Clone, Copy, Debug)]
 struct Geometry {
@@ -45,6 +76,7 @@ pub struct ConvRelu {
     pub pad: usize,
     /// Whether the input needs a gradient (false for the image).
     pub input_grad: bool,
+    pub kernels: Kernels,
 }
 
 /// The batch is split into this many contiguous groups of images, whatever the thread count,
@@ -56,8 +88,15 @@ const CHUNK_FLOATS: usize = 1 << 17;
 
 /// `x`: N x H x W x C_in (NHWC), `w`: C_out x C_in x k x k (PyTorch layout), `b`: C_out.
 /// Returns relu(conv(x, w) + b) as N x H_out x W_out x C_out.
-pub fn conv_relu(x: &Tensor, w: &Tensor, b: &Tensor, stride: usize, pad: usize, input_grad: bool) -> Result<Tensor> {
-    let op = ConvRelu { stride, pad, input_grad };
+pub fn conv_relu(
+    x: &Tensor,
+    w: &Tensor,
+    b: &Tensor,
+    (stride, pad): (usize, usize),
+    input_grad: bool,
+    kernels: Kernels,
+) -> Result<Tensor> {
+    let op = ConvRelu { stride, pad, input_grad, kernels };
     x.contiguous()?.apply_op3(&w.contiguous()?, &b.contiguous()?, op)
 }
 
@@ -198,22 +237,30 @@ fn buffer(len: usize) -> Vec<f32> {
 }
 
 /// A buffer of `len` floats with arbitrary (initialised) contents, for outputs that are
-/// written in full.
+/// written in full: the smallest free one that fits, without clearing it.
 fn reused(len: usize) -> Vec<f32> {
     let mut pool = POOL.lock().unwrap();
-    let mut v = match pool.iter().position(|v| v.capacity() >= len) {
+    let fit = (0..pool.len()).filter(|&i| pool[i].capacity() >= len).min_by_key(|&i| pool[i].capacity());
+    let mut v = match fit {
         Some(i) => pool.swap_remove(i),
         None => Vec::with_capacity(len),
     };
     drop(pool);
-    v.resize(len, 0.0);
+    if v.len() < len {
+        v.resize(len, 0.0);
+    }
     v.truncate(len);
     v
 }
 
-fn recycle(v: Vec<f32>) {
+fn recycle(mut v: Vec<f32>) {
     let mut pool = POOL.lock().unwrap();
-    if v.capacity() > 0 && pool.len() < 16 {
+    if v.capacity() > 0 && pool.len() < 24 {
+        // Keep the initialised length: `reused` need not clear what it hands out again.
+        let cap = v.capacity();
+        if v.len() < cap {
+            v.resize(cap, 0.0);
+        }
         pool.push(v);
     }
 }
@@ -272,7 +319,7 @@ fn matmul(
 }
 
 /// relu(conv(x) + b) of a whole batch (NHWC in and out).
-fn forward_layer(x: &[f32], g: &Geometry, w: &[f32], b: &[f32]) -> Vec<f32> {
+fn forward_layer(x: &[f32], g: &Geometry, w: &[f32], b: &[f32], kernels: Kernels) -> Vec<f32> {
     let wmat = weights_matrix(w, g);
     let (kd, cout, px) = (g.kdim(), g.cout, g.ho * g.wo);
     let chunk = (CHUNK_FLOATS / (px * kd)).max(1);
@@ -287,8 +334,14 @@ fn forward_layer(x: &[f32], g: &Geometry, w: &[f32], b: &[f32]) -> Vec<f32> {
         parts.push((grp, head));
         rest = tail;
     }
+    let fast = use_direct(g, false, kernels);
     parts.into_par_iter().for_each(|(grp, mut out)| {
         SCRATCH.with_borrow_mut(|[cols, _, _]| {
+            #[cfg(target_arch = "x86_64")]
+            if fast {
+                let imgs = grp[0].start..grp.last().map_or(0, |r| r.end);
+                return direct::forward_images(x, g, (&wmat, b), imgs, cols, out);
+            }
             for imgs in grp {
                 let rows = imgs.len() * px;
                 im2col(x, g, imgs.clone(), cols);
@@ -308,6 +361,19 @@ fn forward_layer(x: &[f32], g: &Geometry, w: &[f32], b: &[f32]) -> Vec<f32> {
 
 /// Gradients of one layer from its input `x`, output `y` and output gradient `gr`:
 /// (input gradient if `input_grad`, weight gradient in PyTorch layout, bias gradient).
+/// How a layer's backward handles the ReLU masks between the layers of a stack: each layer
+/// masks the input gradient it passes down with its input (the lower layer's ReLU output) > 0,
+/// while that gradient is still in cache, so the lower layer reads the gradient once and not its
+/// output too.
+#[derive(Clone, Copy, Default)]
+struct Masks {
+    /// The output gradient is already zero wherever this layer's output is.
+    upstream: bool,
+    /// Zero the input gradient wherever the input is not positive.
+    input: bool,
+}
+
+#[allow(clippy::too_many_arguments)]
 fn backward_layer(
     x: &[f32],
     y: &[f32],
@@ -315,13 +381,22 @@ fn backward_layer(
     g: &Geometry,
     w: &[f32],
     input_grad: bool,
+    masks: Masks,
+    kernels: Kernels,
 ) -> (Option<Vec<f32>>, Vec<f32>, Vec<f32>) {
     let (kd, cout, px) = (g.kdim(), g.cout, g.ho * g.wo);
     let chunk = (CHUNK_FLOATS / (px * kd)).max(1);
     let plan = groups(g.n, chunk);
     let wmat = weights_matrix(w, g);
+    let fast = use_direct(g, input_grad, kernels);
+    #[cfg(target_arch = "x86_64")]
+    let wt = if fast && input_grad { direct::transposed_weights(w, g) } else { Vec::new() };
     let in_img = g.h * g.w * g.cin;
-    let mut dx = if input_grad { buffer(g.n * in_img) } else { Vec::new() };
+    let mut dx = match (input_grad, fast) {
+        (false, _) => Vec::new(),
+        (true, true) => reused(g.n * in_img), // the direct kernels write every entry
+        (true, false) => buffer(g.n * in_img),
+    };
     // Per group: partial dW and db (summed below in group order), its images' dx.
     let partials: Vec<(Vec<f32>, Vec<f32>)> = {
         let mut dx_parts: Vec<Option<&mut [f32]>> = Vec::new();
@@ -346,17 +421,35 @@ fn backward_layer(
                         let rows = imgs.len() * px;
                         let r0 = imgs.start * px * cout;
                         // dz = grad * relu'(z), from the saved output (z > 0 exactly where y > 0).
-                        dz.clear();
-                        dz.extend(
-                            y[r0..r0 + rows * cout]
-                                .iter()
-                                .zip(&gr[r0..r0 + rows * cout])
-                                .map(|(y, g)| if *y > 0.0 { *g } else { 0.0 }),
-                        );
-                        for row in dz.chunks(cout) {
+                        let dz: &[f32] = if masks.upstream {
+                            &gr[r0..r0 + rows * cout]
+                        } else {
+                            dz.resize(rows * cout, 0.0);
+                            dz.truncate(rows * cout);
+                            let (ys, gs) = (&y[r0..r0 + rows * cout], &gr[r0..r0 + rows * cout]);
+                            for ((d, y), g) in dz.iter_mut().zip(ys).zip(gs) {
+                                *d = if *y > 0.0 { *g } else { 0.0 };
+                            }
+                            dz
+                        };
+                        let below = |i: usize| &x[(imgs.start + i) * in_img..(imgs.start + i + 1) * in_img];
+                        for row in dz.chunks_exact(cout) {
                             for (d, v) in db.iter_mut().zip(row) {
                                 *d += v;
                             }
+                        }
+                        #[cfg(target_arch = "x86_64")]
+                        if fast {
+                            direct::weight_grad_images(x, g, dz, imgs.clone(), cols, &mut dwmat);
+                            if let Some(d) = dxg.take() {
+                                let (mine, tail) = d.split_at_mut(imgs.len() * in_img);
+                                for (i, dxi) in mine.chunks_mut(in_img).enumerate() {
+                                    let dzi = &dz[i * px * cout..(i + 1) * px * cout];
+                                    direct::input_grad(g, dzi, &wt, dcols, dxi, masks.input.then(|| below(i)));
+                                }
+                                dxg = Some(tail);
+                            }
+                            continue;
                         }
                         // dW (kd x cout) += cols^T (kd x rows) dz (rows x cout).
                         im2col(x, g, imgs.clone(), cols);
@@ -369,6 +462,13 @@ fn backward_layer(
                             matmul(rows, kd, cout, dcols, false, dz, cout, 1, &wmat, 1, cout);
                             let (mine, tail) = d.split_at_mut(imgs.len() * in_img);
                             col2im(dcols, g, imgs.len(), mine);
+                            if masks.input {
+                                for (i, dxi) in mine.chunks_mut(in_img).enumerate() {
+                                    dxi.iter_mut()
+                                        .zip(below(i))
+                                        .for_each(|(d, x)| *d = if *x > 0.0 { *d } else { 0.0 });
+                                }
+                            }
                             dxg = Some(tail);
                         }
                     }
@@ -382,17 +482,7 @@ fn backward_layer(
         dwmat.iter_mut().zip(pw).for_each(|(a, b)| *a += b);
         db.iter_mut().zip(pb).for_each(|(a, b)| *a += b);
     }
-    let mut dw = vec![0f32; cout * kd];
-    for co in 0..cout {
-        for ci in 0..g.cin {
-            for ky in 0..g.k {
-                for kx in 0..g.k {
-                    dw[((co * g.cin + ci) * g.k + ky) * g.k + kx] = dwmat[((ky * g.k + kx) * g.cin + ci) * cout + co];
-                }
-            }
-        }
-    }
-    (input_grad.then_some(dx), dw, db)
+    (input_grad.then_some(dx), pytorch_weights(&dwmat, g), db)
 }
 
 impl CustomOp3 for ConvRelu {
@@ -411,7 +501,7 @@ impl CustomOp3 for ConvRelu {
     ) -> Result<(CpuStorage, Shape)> {
         let g = self.geometry(lx.shape(), lw.shape())?;
         let (x, w, b) = (slice(sx, lx)?, slice(sw, lw)?, slice(sb, lb)?);
-        let y = forward_layer(x, &g, w, b);
+        let y = forward_layer(x, &g, w, b, self.kernels);
         Ok((CpuStorage::F32(y), Shape::from((g.n, g.ho, g.wo, g.cout))))
     }
 
@@ -426,7 +516,11 @@ impl CustomOp3 for ConvRelu {
         let g = self.geometry(x.shape(), w.shape())?;
         let (dx, dw, db) = with_slice(x, |x| {
             with_slice(w, |w| {
-                with_slice(res, |y| with_slice(grad, |gr| Ok(backward_layer(x, y, gr, &g, w, self.input_grad))))
+                with_slice(res, |y| {
+                    with_slice(grad, |gr| {
+                        Ok(backward_layer(x, y, gr, &g, w, self.input_grad, Masks::default(), self.kernels))
+                    })
+                })
             })
         })?;
         let dx = match dx {
@@ -439,31 +533,43 @@ impl CustomOp3 for ConvRelu {
     }
 }
 
-/// The encoder's three conv layers as one op: `x` (N x H x W x 3, NHWC) and all six
-/// parameters packed into one flat tensor (w1, b1, w2, b2, w3, b3, PyTorch layouts). Between
-/// the layers nothing passes through candle's autograd: intermediate outputs and gradients
-/// live in recycled buffers.
+/// The encoder's three conv layers and its first fully connected layer (+ ReLU) as one op:
+/// `x` (N x H x W x 3, NHWC), the small parameters packed into one flat tensor (w1, b1, w2, b2,
+/// w3, b3, fc1.bias, PyTorch layouts) and fc1.weight (D x F, over the features in (C, H, W)
+/// order; on its own, so the largest parameter is not copied into the pack). Nothing between the layers passes through candle's autograd: the large activations
+/// and their gradients (candle would build each gradient as zeros + add) live in recycled
+/// buffers, and only the N x `dense` output goes back to candle.
 pub struct ConvStack {
-    /// (c_in, c_out) per layer.
+    /// (c_in, c_out) per conv layer.
     pub layers: Vec<(usize, usize)>,
     pub kernel: usize,
     pub stride: usize,
     pub pad: usize,
-    /// The inner layers' outputs, kept for the backward pass.
+    /// Units of the fully connected layer.
+    pub dense: usize,
+    pub kernels: Kernels,
+    /// Each conv layer's output (NHWC), the features (NCHW) and the dense output.
     saved: std::sync::Mutex<Vec<Vec<f32>>>,
+    /// On the direct kernels, each conv layer's zero-padded input.
+    padded: std::sync::Mutex<Vec<Vec<f32>>>,
 }
 
 pub fn conv_stack(
     x: &Tensor,
     packed: &Tensor,
+    dense_weight: &Tensor,
     layers: &[(usize, usize)],
-    kernel: usize,
-    stride: usize,
-    pad: usize,
+    (kernel, stride, pad): (usize, usize, usize),
+    kernels: Kernels,
 ) -> Result<Tensor> {
-    let op = ConvStack { layers: layers.to_vec(), kernel, stride, pad, saved: std::sync::Mutex::new(Vec::new()) };
-    x.contiguous()?.apply_op2(&packed.contiguous()?, op)
+    let dense = dense_weight.dim(0)?;
+    let (saved, padded) = (std::sync::Mutex::new(Vec::new()), std::sync::Mutex::new(Vec::new()));
+    let op = ConvStack { layers: layers.to_vec(), kernel, stride, pad, dense, kernels, saved, padded };
+    x.contiguous()?.apply_op3(&packed.contiguous()?, &dense_weight.contiguous()?, op)
 }
+
+/// Where a layer's weight and bias sit in the packed parameters.
+type Spans = (Range<usize>, Range<usize>);
 
 impl ConvStack {
     fn geometries(&self, x: &Shape) -> Result<Vec<Geometry>> {
@@ -481,83 +587,367 @@ impl ConvStack {
         Ok(out)
     }
 
-    /// Offsets of (weight, bias) of each layer in the packed parameters.
-    fn offsets(&self) -> Vec<(Range<usize>, Range<usize>)> {
+    /// Offsets of (weight, bias) of each conv layer in the packed parameters, and of the dense
+    /// layer's bias after them.
+    fn offsets(&self) -> (Vec<Spans>, Range<usize>) {
         let mut at = 0;
-        self.layers
+        let k2 = self.kernel * self.kernel;
+        let conv = self
+            .layers
             .iter()
             .map(|&(cin, cout)| {
-                let w = at..at + cout * cin * self.kernel * self.kernel;
-                let b = w.end..w.end + cout;
-                at = b.end;
-                (w, b)
+                let w = at..at + cout * cin * k2;
+                at = w.end + cout;
+                (w.clone(), w.end..at)
             })
-            .collect()
+            .collect();
+        (conv, at..at + self.dense)
+    }
+}
+
+/// Per image, a rows x cols matrix -> cols x rows (NHWC <-> NCHW with rows = pixels, cols =
+/// channels, or the reverse). Writes every element of `dst`.
+fn transpose_images(src: &[f32], rows: usize, cols: usize, dst: &mut [f32]) {
+    assert_eq!(src.len(), dst.len());
+    dst.par_chunks_mut(rows * cols).zip(src.par_chunks(rows * cols)).for_each(|(d, s)| {
+        for (c, column) in d.chunks_exact_mut(rows).enumerate() {
+            for (v, x) in column.iter_mut().zip(s[c..].iter().step_by(cols)) {
+                *v = *x;
+            }
+        }
+    });
+}
+
+/// The dense layer's GEMMs run as this many parallel parts (rows or columns): a fixed split, so
+/// the bits do not depend on the thread count, and few parts, so each packs its operands once.
+const DENSE_PARTS: usize = 4;
+
+/// relu(f w^T + b): `f` is N x F, `w` D x F (PyTorch layout), out N x D.
+fn dense_forward(f: &[f32], w: &[f32], b: &[f32], nf: usize, d: usize) -> Vec<f32> {
+    let n = f.len() / nf;
+    let rows = n.div_ceil(DENSE_PARTS);
+    let mut y = reused(n * d); // written in full by the GEMM
+    y.par_chunks_mut(rows * d).enumerate().for_each(|(i, out)| {
+        matmul(out.len() / d, d, nf, out, false, &f[i * rows * nf..], nf, 1, w, 1, nf);
+        for row in out.chunks_mut(d) {
+            for (v, bias) in row.iter_mut().zip(b) {
+                *v = (*v + bias).max(0.0);
+            }
+        }
+    });
+    y
+}
+
+/// Gradients of the dense layer from its input `f`, output `y` and output gradient `gr`:
+/// (input gradient N x F, weight gradient D x F, bias gradient D).
+fn dense_backward(f: &[f32], y: &[f32], gr: &[f32], w: &[f32], nf: usize, d: usize) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let n = f.len() / nf;
+    let dz: Vec<f32> = y.iter().zip(gr).map(|(y, g)| if *y > 0.0 { *g } else { 0.0 }).collect();
+    let mut db = vec![0f32; d];
+    for row in dz.chunks(d) {
+        db.iter_mut().zip(row).for_each(|(a, v)| *a += v);
+    }
+    // dW (D x F) = dz^T f, in column parts (each packs only its columns of f); then transposed
+    // into place.
+    let cols = nf.div_ceil(DENSE_PARTS);
+    let parts: Vec<Vec<f32>> = (0..nf.div_ceil(cols))
+        .into_par_iter()
+        .map(|i| {
+            let c = cols.min(nf - i * cols);
+            let mut out = vec![0f32; d * c];
+            matmul(d, c, n, &mut out, false, &dz, 1, d, &f[i * cols..], nf, 1);
+            out
+        })
+        .collect();
+    let mut dw = vec![0f32; d * nf];
+    for (i, part) in parts.iter().enumerate() {
+        let c = part.len() / d;
+        for (r, row) in part.chunks(c).enumerate() {
+            dw[r * nf + i * cols..r * nf + i * cols + c].copy_from_slice(row);
+        }
+    }
+    // df (N x F) = dz w, in row parts.
+    let rows = n.div_ceil(DENSE_PARTS);
+    let mut df = reused(n * nf);
+    df.par_chunks_mut(rows * nf).enumerate().for_each(|(i, out)| {
+        matmul(out.len() / nf, nf, d, out, false, &dz[i * rows * d..], d, 1, w, nf, 1);
+    });
+    (df, dw, db)
+}
+
+/// Splits each buffer into the groups' contiguous image ranges: per group, one mutable slice
+/// per buffer (`per_image[i]` floats per image of buffer i).
+fn group_slices<'a>(bufs: Vec<&'a mut [f32]>, per_image: &[usize], plan: &[Range<usize>]) -> Vec<Vec<&'a mut [f32]>> {
+    let mut out: Vec<Vec<&mut [f32]>> = plan.iter().map(|_| Vec::new()).collect();
+    for (buf, &len) in bufs.into_iter().zip(per_image) {
+        let mut rest = buf;
+        for (grp, imgs) in out.iter_mut().zip(plan) {
+            let (head, tail) = rest.split_at_mut(imgs.len() * len);
+            grp.push(head);
+            rest = tail;
+        }
+    }
+    out
+}
+
+/// The batch's groups as single image ranges (see [`GROUPS`]).
+fn image_groups(n: usize) -> Vec<Range<usize>> {
+    groups(n, n.max(1)).into_iter().map(|g| g[0].start..g.last().map_or(0, |r| r.end)).collect()
+}
+
+/// Every conv layer on the direct kernels, depth first: each image goes through all layers
+/// before the next, so a layer reads its input from cache. Returns each layer's output and its
+/// zero-padded input (kept for the weight gradients, so the backward pass pads nothing).
+#[cfg(target_arch = "x86_64")]
+fn stack_forward_direct(x: &[f32], gs: &[Geometry], params: &[(&[f32], &[f32])]) -> (Vec<Vec<f32>>, Vec<Vec<f32>>) {
+    let mats: Vec<Vec<f32>> = gs.iter().zip(params).map(|(g, (w, _))| weights_matrix(w, g)).collect();
+    let outs: Vec<usize> = gs.iter().map(|g| g.ho * g.wo * g.cout).collect();
+    let pads: Vec<usize> = gs.iter().map(direct::padded_len).collect();
+    let n = gs[0].n;
+    // Written in full: outputs by the kernels, padded inputs by pad_into.
+    let mut ys: Vec<Vec<f32>> = outs.iter().map(|len| reused(n * len)).collect();
+    let mut xps: Vec<Vec<f32>> = pads.iter().map(|len| reused(n * len)).collect();
+    let plan = image_groups(n);
+    let in_img = gs[0].h * gs[0].w * gs[0].cin;
+    let y_parts = group_slices(ys.iter_mut().map(|y| y.as_mut_slice()).collect(), &outs, &plan);
+    let xp_parts = group_slices(xps.iter_mut().map(|y| y.as_mut_slice()).collect(), &pads, &plan);
+    y_parts.into_par_iter().zip(xp_parts).zip(&plan).for_each(|((mut y, mut xp), imgs)| {
+        for i in 0..imgs.len() {
+            let n = imgs.start + i;
+            for l in 0..gs.len() {
+                let (below, above) = y.split_at_mut(l);
+                let input: &[f32] = if l == 0 {
+                    &x[n * in_img..(n + 1) * in_img]
+                } else {
+                    &below[l - 1][i * outs[l - 1]..][..outs[l - 1]]
+                };
+                let padded = &mut xp[l][i * pads[l]..(i + 1) * pads[l]];
+                direct::pad_into(input, &gs[l], padded);
+                direct::forward(padded, &gs[l], &mats[l], params[l].1, &mut above[0][i * outs[l]..(i + 1) * outs[l]]);
+            }
+        }
+    });
+    (ys, xps)
+}
+
+/// The backward pass of [`stack_forward_direct`], depth first per image: the gradient a layer
+/// passes down never leaves the cache. `xps` are the layers' padded inputs and `ys` their
+/// outputs from the forward pass, `gr` the top output's gradient (NHWC). Returns each layer's (weight gradient in PyTorch layout, bias gradient).
+#[cfg(target_arch = "x86_64")]
+fn stack_backward_direct(
+    xps: &[Vec<f32>],
+    ys: &[Vec<f32>],
+    gr: &[f32],
+    gs: &[Geometry],
+    weights: &[&[f32]],
+) -> Vec<(Vec<f32>, Vec<f32>)> {
+    let wts: Vec<Vec<f32>> = gs.iter().zip(weights).map(|(g, w)| direct::transposed_weights(w, g)).collect();
+    let top = gs.len() - 1;
+    let plan = image_groups(gs[0].n);
+    let in_img = |l: usize| gs[l].h * gs[l].w * gs[l].cin;
+    let out_img = |l: usize| gs[l].ho * gs[l].wo * gs[l].cout;
+    let pads: Vec<usize> = gs.iter().map(direct::padded_len).collect();
+    // Per group: every layer's partial dW ((ky, kx, c_in) x c_out) and db, summed in group order.
+    type Grads = Vec<(Vec<f32>, Vec<f32>)>;
+    let partials: Vec<Grads> = plan
+        .par_iter()
+        .map(|imgs| {
+            let mut acc: Grads = gs.iter().map(|g| (vec![0f32; g.kdim() * g.cout], vec![0f32; g.cout])).collect();
+            SCRATCH.with_borrow_mut(|[_, _, dzp]| {
+                // dz of each layer for the current image (the output gradient where the output is
+                // positive), allocated once per group.
+                let mut dz: Vec<Vec<f32>> = (0..gs.len()).map(|l| vec![0f32; out_img(l)]).collect();
+                for n in imgs.clone() {
+                    let (y, g) =
+                        (&ys[top][n * out_img(top)..][..out_img(top)], &gr[n * out_img(top)..][..out_img(top)]);
+                    for ((d, y), g) in dz[top].iter_mut().zip(y).zip(g) {
+                        *d = if *y > 0.0 { *g } else { 0.0 };
+                    }
+                    for l in (0..gs.len()).rev() {
+                        let padded = &xps[l][n * pads[l]..(n + 1) * pads[l]];
+                        let (below, here) = dz.split_at_mut(l);
+                        let (dw, db) = &mut acc[l];
+                        for row in here[0].chunks_exact(gs[l].cout) {
+                            db.iter_mut().zip(row).for_each(|(a, v)| *a += v);
+                        }
+                        direct::weight_grad(padded, &gs[l], &here[0], dw);
+                        if l > 0 {
+                            // The layer below's dz: this input gradient, masked by its ReLU.
+                            let input = &ys[l - 1][n * in_img(l)..(n + 1) * in_img(l)];
+                            direct::input_grad(&gs[l], &here[0], &wts[l], dzp, &mut below[l - 1], Some(input));
+                        }
+                    }
+                }
+            });
+            acc
+        })
+        .collect();
+    gs.iter()
+        .enumerate()
+        .map(|(l, g)| {
+            let (mut dwm, mut db) = (vec![0f32; g.kdim() * g.cout], vec![0f32; g.cout]);
+            for part in &partials {
+                dwm.iter_mut().zip(&part[l].0).for_each(|(a, b)| *a += b);
+                db.iter_mut().zip(&part[l].1).for_each(|(a, b)| *a += b);
+            }
+            (pytorch_weights(&dwm, g), db)
+        })
+        .collect()
+}
+
+/// Weight matrix (ky, kx, c_in) x c_out -> C_out x C_in x k x k (the inverse of
+/// [`weights_matrix`]).
+fn pytorch_weights(dwmat: &[f32], g: &Geometry) -> Vec<f32> {
+    let mut dw = vec![0f32; g.cout * g.kdim()];
+    for co in 0..g.cout {
+        for ci in 0..g.cin {
+            for ky in 0..g.k {
+                for kx in 0..g.k {
+                    dw[((co * g.cin + ci) * g.k + ky) * g.k + kx] = dwmat[((ky * g.k + kx) * g.cin + ci) * g.cout + co];
+                }
+            }
+        }
+    }
+    dw
+}
+
+impl ConvStack {
+    /// Whether every conv layer runs on the direct kernels (then depth first, one image at a time).
+    fn direct(&self, gs: &[Geometry]) -> bool {
+        gs.iter().enumerate().all(|(l, g)| use_direct(g, l > 0, self.kernels))
+    }
+
+    /// Each conv layer's output (NHWC); on the direct kernels their padded inputs go to
+    /// `self.padded`.
+    fn conv_forward(&self, x: &[f32], gs: &[Geometry], p: &[f32], offs: &[Spans]) -> Vec<Vec<f32>> {
+        #[cfg(target_arch = "x86_64")]
+        if self.direct(gs) {
+            let params: Vec<(&[f32], &[f32])> = offs.iter().map(|(w, b)| (&p[w.clone()], &p[b.clone()])).collect();
+            let (ys, xps) = stack_forward_direct(x, gs, &params);
+            *self.padded.lock().unwrap() = xps;
+            return ys;
+        }
+        let mut ys: Vec<Vec<f32>> = Vec::new();
+        for (l, g) in gs.iter().enumerate() {
+            let input: &[f32] = if l == 0 { x } else { &ys[l - 1] };
+            let y = forward_layer(input, g, &p[offs[l].0.clone()], &p[offs[l].1.clone()], self.kernels);
+            ys.push(y);
+        }
+        ys
     }
 }
 
 impl Drop for ConvStack {
     fn drop(&mut self) {
-        for v in std::mem::take(&mut *self.saved.lock().unwrap()) {
+        let saved = std::mem::take(&mut *self.saved.lock().unwrap());
+        let padded = std::mem::take(&mut *self.padded.lock().unwrap());
+        for v in saved.into_iter().chain(padded) {
             recycle(v);
         }
     }
 }
 
-impl candle_core::CustomOp2 for ConvStack {
+impl candle_core::CustomOp3 for ConvStack {
     fn name(&self) -> &'static str {
         "conv-stack-nhwc"
     }
 
-    fn cpu_fwd(&self, sx: &CpuStorage, lx: &Layout, sp: &CpuStorage, lp: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        sx: &CpuStorage,
+        lx: &Layout,
+        sp: &CpuStorage,
+        lp: &Layout,
+        sw: &CpuStorage,
+        lw: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         let gs = self.geometries(lx.shape())?;
-        let (x, p) = (slice(sx, lx)?, slice(sp, lp)?);
-        let offs = self.offsets();
-        if p.len() != offs.last().map_or(0, |o| o.1.end) {
+        let last = *gs.last().unwrap();
+        let nf = last.ho * last.wo * last.cout;
+        let (x, p, dense_w) = (slice(sx, lx)?, slice(sp, lp)?, slice(sw, lw)?);
+        let (offs, dense_b) = self.offsets();
+        if p.len() != dense_b.end || dense_w.len() != self.dense * nf {
             candle_core::bail!(
-                "conv_stack: {} packed parameters, expected {}",
+                "conv_stack: {} packed parameters and {} dense weights, expected {} and {}",
                 p.len(),
-                offs.last().map_or(0, |o| o.1.end)
+                dense_w.len(),
+                dense_b.end,
+                self.dense * nf
             );
         }
-        let mut saved = Vec::new();
-        let mut y = forward_layer(x, &gs[0], &p[offs[0].0.clone()], &p[offs[0].1.clone()]);
-        for l in 1..gs.len() {
-            let next = forward_layer(&y, &gs[l], &p[offs[l].0.clone()], &p[offs[l].1.clone()]);
-            saved.push(std::mem::replace(&mut y, next));
-        }
+        let mut saved = self.conv_forward(x, &gs, p, &offs);
+        let y = saved.pop().expect("at least one conv layer");
+        // The features in PyTorch's (C, H, W) order, then the dense layer.
+        let mut features = reused(y.len());
+        transpose_images(&y, last.ho * last.wo, last.cout, &mut features);
+        saved.push(y);
+        let out = dense_forward(&features, dense_w, &p[dense_b], nf, self.dense);
+        saved.push(features);
+        saved.push(out.clone());
         *self.saved.lock().unwrap() = saved;
-        let last = gs.last().unwrap();
-        Ok((CpuStorage::F32(y), Shape::from((last.n, last.ho, last.wo, last.cout))))
+        Ok((CpuStorage::F32(out), Shape::from((last.n, self.dense))))
     }
 
     fn bwd(
         &self,
         x: &Tensor,
         packed: &Tensor,
-        res: &Tensor,
+        dense_weight: &Tensor,
+        _res: &Tensor,
         grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let gs = self.geometries(x.shape())?;
-        let offs = self.offsets();
+        let last = *gs.last().unwrap();
+        let nf = last.ho * last.wo * last.cout;
+        let (offs, dense_b) = self.offsets();
         let saved = self.saved.lock().unwrap();
-        if saved.len() + 1 != gs.len() {
+        if saved.len() != gs.len() + 2 {
             candle_core::bail!("conv_stack: backward without a forward");
         }
         let mut dp = vec![0f32; packed.elem_count()];
+        let mut dense_dw = Vec::new();
         with_slice(x, |x| {
             with_slice(packed, |p| {
-                with_slice(res, |y_last| {
+                with_slice(dense_weight, |dense_w| {
                     with_slice(grad, |gr| {
-                        let mut dy: Option<Vec<f32>> = None;
+                        let (features, out) = (&saved[gs.len()], &saved[gs.len() + 1]);
+                        let (df, dw, db) = dense_backward(features, out, gr, dense_w, nf, self.dense);
+                        dense_dw = dw;
+                        dp[dense_b.clone()].copy_from_slice(&db);
+                        // Back to NHWC for the conv layers.
+                        let mut dy = reused(df.len());
+                        transpose_images(&df, last.cout, last.ho * last.wo, &mut dy);
+                        recycle(df);
+                        #[cfg(target_arch = "x86_64")]
+                        if self.direct(&gs) {
+                            let weights: Vec<&[f32]> = offs.iter().map(|(w, _)| &p[w.clone()]).collect();
+                            let padded = self.padded.lock().unwrap();
+                            let grads = stack_backward_direct(&padded, &saved[..gs.len()], &dy, &gs, &weights);
+                            for ((w, b), (dw, db)) in offs.iter().zip(grads) {
+                                dp[w.clone()].copy_from_slice(&dw);
+                                dp[b.clone()].copy_from_slice(&db);
+                            }
+                            recycle(dy);
+                            return Ok(());
+                        }
+                        let mut dy = Some(dy);
                         for l in (0..gs.len()).rev() {
                             let input: &[f32] = if l == 0 { x } else { &saved[l - 1] };
-                            let output: &[f32] = if l + 1 == gs.len() { y_last } else { &saved[l] };
-                            let upstream: &[f32] = dy.as_deref().unwrap_or(gr);
-                            let (dx, dw, db) =
-                                backward_layer(input, output, upstream, &gs[l], &p[offs[l].0.clone()], l > 0);
-                            dp[offs[l].0.clone()].copy_from_slice(&dw);
-                            dp[offs[l].1.clone()].copy_from_slice(&db);
+                            let upstream = dy.as_deref().expect("conv layers above the first pass a gradient down");
+                            let masks = Masks { upstream: l + 1 < gs.len(), input: l > 0 };
+                            let (w, b) = offs[l].clone();
+                            let (dx, dw, db) = backward_layer(
+                                input,
+                                &saved[l],
+                                upstream,
+                                &gs[l],
+                                &p[w.clone()],
+                                l > 0,
+                                masks,
+                                self.kernels,
+                            );
+                            dp[w].copy_from_slice(&dw);
+                            dp[b].copy_from_slice(&db);
                             if let Some(old) = std::mem::replace(&mut dy, dx) {
                                 recycle(old);
                             }
@@ -567,6 +957,8 @@ impl candle_core::CustomOp2 for ConvStack {
                 })
             })
         })?;
-        Ok((None, Some(Tensor::from_vec(dp, packed.shape(), packed.device())?)))
+        let dp = Tensor::from_vec(dp, packed.shape(), packed.device())?;
+        let dw = Tensor::from_vec(dense_dw, dense_weight.shape(), dense_weight.device())?;
+        Ok((None, Some(dp), Some(dw)))
     }
 }

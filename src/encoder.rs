@@ -70,6 +70,8 @@ pub struct Encoder {
     pub params: Vec<(String, Var)>,
     /// Use plain candle ops even where the fast CPU convolution applies (tests compare both).
     pub reference: bool,
+    /// Which kernels the fast CPU path runs on.
+    pub kernels: crate::conv::Kernels,
 }
 
 impl Encoder {
@@ -88,7 +90,7 @@ impl Encoder {
             params.push((format!("{name}.weight"), Var::from_tensor(&w)?));
             params.push((format!("{name}.bias"), Var::from_tensor(&b)?));
         }
-        Ok(Encoder { shape, params, reference: false })
+        Ok(Encoder { shape, params, reference: false, kernels: Default::default() })
     }
 
     fn param(&self, i: usize) -> &Tensor {
@@ -101,17 +103,22 @@ impl Encoder {
     pub fn forward(&self, images: &Tensor) -> Result<Tensor> {
         let fast = !self.reference && images.device().is_cpu() && images.dtype() == DType::F32;
         let mut x = images.clone();
+        let mut first_dense = 3;
         if fast {
-            let conv: Vec<Tensor> = (0..6).map(|i| self.param(i).flatten_all()).collect::<candle_core::Result<_>>()?;
+            // The convolutions and fc1 in one op (crate::conv), from the NHWC frames.
+            // Conv weights and biases and fc1's bias in one flat tensor; fc1's weight on its own.
+            let small = [0, 1, 2, 3, 4, 5, 7].map(|i| self.param(i).flatten_all());
+            let small = small.into_iter().collect::<candle_core::Result<Vec<_>>>()?;
             let mut layers = Vec::new();
             let mut cin = 3;
             for c in CONV_CHANNELS {
                 layers.push((cin, c));
                 cin = c;
             }
-            x = crate::conv::conv_stack(&x, &Tensor::cat(&conv, 0)?, &layers, KERNEL, STRIDE, PADDING)?;
-            // NHWC -> NCHW so the features flatten in PyTorch's (C, H, W) order.
-            x = x.permute((0, 3, 1, 2))?;
+            let geometry = (KERNEL, STRIDE, PADDING);
+            let packed = Tensor::cat(&small, 0)?;
+            x = crate::conv::conv_stack(&x, &packed, self.param(6), &layers, geometry, self.kernels)?;
+            first_dense = 4;
         } else {
             x = x.permute((0, 3, 1, 2))?.contiguous()?;
             for layer in 0..3 {
@@ -119,9 +126,9 @@ impl Encoder {
                 x = x.conv2d(w, PADDING, STRIDE, 1, 1)?;
                 x = x.broadcast_add(&b.reshape((1, b.dim(0)?, 1, 1))?)?.relu()?;
             }
+            x = x.flatten_from(1)?;
         }
-        x = x.contiguous()?.flatten_from(1)?;
-        for layer in 3..6 {
+        for layer in first_dense..6 {
             let (w, b) = (self.param(2 * layer), self.param(2 * layer + 1));
             x = x.matmul(&w.t()?)?.broadcast_add(b)?;
             if layer < 5 {

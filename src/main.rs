@@ -265,7 +265,19 @@ enum BenchCmd {
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
+unsafe extern "C" {
+    /// mimalloc's option setter (exported by the mimalloc the allocator links).
+    fn mi_option_set(option: std::ffi::c_int, value: std::ffi::c_long);
+}
+/// `mi_option_purge_delay` in mimalloc 3's option enum.
+const MI_OPTION_PURGE_DELAY: std::ffi::c_int = 15;
+
 fn main() -> ExitCode {
+    // A training step frees and reallocates the same large buffers: by default mimalloc gives
+    // freed memory back to the OS after 10 ms and every step pays page faults and zeroing again
+    // (~25,000 faults in 30 steps, 12% of CPU time). Keep it instead.
+    // SAFETY: a plain setter; any value is valid for this option.
+    unsafe { mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
     // Mesa's llvmpipe splits each frame over its own threads, which for small frames costs more
     // than it gains and fights our one-renderer-per-worker parallelism: rasterise inline.
     if std::env::var_os("LP_NUM_THREADS").is_none() {

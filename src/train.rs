@@ -363,11 +363,35 @@ impl Adam {
             // Gradients can carry an op history (they are built from the variables); detached,
             // the moments do not chain every step's graph into the next one.
             let Some(g) = grads.get(var).map(|g| g.detach()) else { continue };
+            if g.device().is_cpu() && g.dtype() == DType::F32 {
+                self.fused_step(i, var, &g, (c1, c2))?;
+                continue;
+            }
             self.m[i] = ((&self.m[i] * Self::B1)? + (&g * (1.0 - Self::B1))?)?.detach();
             self.v[i] = ((&self.v[i] * Self::B2)? + (g.sqr()? * (1.0 - Self::B2))?)?.detach();
             let update = ((&self.m[i] / c1)? / ((&self.v[i] / c2)?.sqrt()? + Self::EPS)?)?;
             var.set(&(var.as_tensor().detach() - (update * self.lr)?)?)?;
         }
+        Ok(())
+    }
+
+    /// The same update as the tensor ops above, in one pass over f32 slices on the CPU (the
+    /// ops above allocate and sweep each parameter-sized tensor ten times).
+    fn fused_step(&mut self, i: usize, var: &Var, g: &Tensor, (c1, c2): (f64, f64)) -> Result<()> {
+        let flat = |t: &Tensor| -> Result<Vec<f32>> { Ok(t.flatten_all()?.to_vec1::<f32>()?) };
+        let (g, mut m, mut v, mut p) = (flat(g)?, flat(&self.m[i])?, flat(&self.v[i])?, flat(var.as_tensor())?);
+        let (b1, b2, eps, lr) = (Self::B1 as f32, Self::B2 as f32, Self::EPS as f32, self.lr as f32);
+        let (c1, c2) = (c1 as f32, c2 as f32);
+        for (((g, m), v), p) in g.iter().zip(&mut m).zip(&mut v).zip(&mut p) {
+            *m = b1 * *m + (1.0 - b1) * g;
+            *v = b2 * *v + (1.0 - b2) * g * g;
+            *p -= lr * ((*m / c1) / ((*v / c2).sqrt() + eps));
+        }
+        let shape = var.shape().clone();
+        let device = var.device().clone();
+        self.m[i] = Tensor::from_vec(m, shape.clone(), &device)?;
+        self.v[i] = Tensor::from_vec(v, shape.clone(), &device)?;
+        var.set(&Tensor::from_vec(p, shape, &device)?)?;
         Ok(())
     }
 }
@@ -584,9 +608,12 @@ impl Trainer {
         }
         let auto = self.cfg.weights == Weights::Auto;
         let mut norms = BTreeMap::new();
+        let mut per_prior = Vec::new();
         if measure || self.calibrating(&ls) {
             for (p, l) in &ls {
-                norms.insert(*p, grad_norm(&self.enc, &l.backward()?)?);
+                let g = l.backward()?;
+                norms.insert(*p, grad_norm(&self.enc, &g)?);
+                per_prior.push((*p, g));
             }
             if auto {
                 self.auto_weights(&norms);
@@ -597,7 +624,12 @@ impl Trainer {
         if !total_v.is_finite() {
             bail!("step {}: total loss is {total_v}", self.progress.step);
         }
-        let grads = total.backward()?;
+        let grads = match per_prior.is_empty() {
+            true => total.backward()?,
+            // Backprop is linear: the total's gradient is the weighted sum of the priors' gradients
+            // just computed, no sixth pass through the encoder needed.
+            false => self.combine(per_prior)?,
+        };
         self.adam.step(&self.enc.params, &grads)?;
 
         let value = |p: Prior| ls.iter().find(|(q, _)| *q == p).map(|(_, l)| scalar(l)).transpose();
@@ -613,6 +645,28 @@ impl Trainer {
             weight: Prior::ALL.iter().map(|p| self.progress.weights.get(p).copied().unwrap_or(0.0)).collect(),
             grad_norm: Prior::ALL.iter().map(|p| norms.get(p).copied()).collect(),
         })
+    }
+
+    /// sum_p weight_p grad_p for every encoder parameter, in a gradient store (the first
+    /// prior's, reused).
+    fn combine(&self, per_prior: Vec<(Prior, GradStore)>) -> Result<GradStore> {
+        let weight = |p: &Prior| self.progress.weights.get(p).copied().unwrap_or(0.0);
+        let mut stores = per_prior.into_iter();
+        let (first, mut out) = stores.next().context("no active prior")?;
+        let rest: Vec<(Prior, GradStore)> = stores.collect();
+        for (_, var) in &self.enc.params {
+            let mut sum = match out.get(var) {
+                Some(g) => (g * weight(&first))?,
+                None => var.zeros_like()?,
+            };
+            for (p, store) in &rest {
+                if let Some(g) = store.get(var) {
+                    sum = (sum + (g * weight(p))?)?;
+                }
+            }
+            out.insert(var, sum);
+        }
+        Ok(out)
     }
 
     /// Validation loss for the convergence test, with fixed reference weights (the manual
@@ -685,9 +739,33 @@ impl Trainer {
         if self.cfg.snapshot_every > 0 && self.progress.step == 0 && self.progress.snapshots.is_empty() {
             self.snapshot(&frames)?;
         }
+        // Batches are a pure function of (seed, step): a loader thread cuts and converts the
+        // next one while this one trains.
+        let (cfg, device, first) = (self.cfg.clone(), self.device.clone(), self.progress.step);
+        std::thread::scope(|scope| {
+            self.train_loop(
+                data,
+                &frames,
+                start,
+                loader(scope, &data.train, cfg, device, first),
+                &mut on_row,
+                &mut checkpoint,
+            )
+        })
+    }
+
+    fn train_loop(
+        &mut self,
+        data: &TrainData,
+        frames: &Option<Tensor>,
+        start: Instant,
+        batches: std::sync::mpsc::Receiver<Result<Batch>>,
+        on_row: &mut impl FnMut(&LogRow),
+        checkpoint: &mut impl FnMut(&Trainer) -> Result<()>,
+    ) -> Result<()> {
         while !self.progress.done {
             let step = self.progress.step;
-            let batch = sample_batch(&data.train, &self.cfg, TRAIN_STREAM, step, &self.device)?;
+            let batch = batches.recv().context("the batch loader stopped")??;
             // Log (and measure gradient norms) at the first step and every log_every steps;
             // evaluations fall on logged steps because eval_every is a multiple of log_every.
             let log_now = step == 0 || (step + 1) % self.cfg.log_every as u64 == 0;
@@ -713,7 +791,7 @@ impl Trainer {
             }
             let every = self.cfg.snapshot_every as u64;
             if every > 0 && (self.progress.step % every == 0 || self.progress.done) {
-                self.snapshot(&frames)?;
+                self.snapshot(frames)?;
             }
             if self.progress.step % self.cfg.checkpoint_every as u64 == 0 && !self.progress.done {
                 checkpoint(self)?;
@@ -721,6 +799,26 @@ impl Trainer {
         }
         Ok(())
     }
+}
+
+/// Training batches for steps `first`, `first + 1`, ... from a thread of their own, one ahead;
+/// it stops when the receiver is dropped.
+fn loader<'s>(
+    scope: &'s std::thread::Scope<'s, '_>,
+    episodes: &'s [Episode],
+    cfg: TrainConfig,
+    device: Device,
+    first: u64,
+) -> std::sync::mpsc::Receiver<Result<Batch>> {
+    let (tx, rx) = std::sync::mpsc::sync_channel(1);
+    scope.spawn(move || {
+        for step in first.. {
+            if tx.send(sample_batch(episodes, &cfg, TRAIN_STREAM, step, &device)).is_err() {
+                break;
+            }
+        }
+    });
+    rx
 }
 
 impl Trainer {

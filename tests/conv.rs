@@ -2,7 +2,8 @@
 //! batch 1, thread-count independence, and whole training runs.
 
 use candle_core::{DType, Device, Tensor, Var};
-use pve::conv::conv_relu;
+use pve::conv::{Kernels, conv_relu};
+use pve::encoder::{Encoder, EncoderShape};
 use pve::task::Task;
 use pve::train::{Convergence, TrainConfig, Trainer, sample_batch};
 use rand::{Rng, SeedableRng};
@@ -33,13 +34,13 @@ fn reference(x: &Tensor, w: &Tensor, b: &Tensor, stride: usize, pad: usize) -> T
 }
 
 /// (y, dx, dw, db) of loss = sum(y * r) for a fixed random r.
-fn run(fast: bool, shape: (usize, usize, usize, usize, usize), stride: usize, pad: usize) -> Vec<Vec<f32>> {
+fn run(fast: Option<Kernels>, shape: (usize, usize, usize, usize, usize), stride: usize, pad: usize) -> Vec<Vec<f32>> {
     let (n, h, w, cin, cout) = shape;
     let x = Var::from_tensor(&random(&[n, h, w, cin], 1, 1.0)).unwrap();
     let wt = Var::from_tensor(&random(&[cout, cin, 5, 5], 2, 0.3)).unwrap();
     let b = Var::from_tensor(&random(&[cout], 3, 0.1)).unwrap();
-    let y = if fast {
-        conv_relu(x.as_tensor(), wt.as_tensor(), b.as_tensor(), stride, pad, true).unwrap()
+    let y = if let Some(kernels) = fast {
+        conv_relu(x.as_tensor(), wt.as_tensor(), b.as_tensor(), (stride, pad), true, kernels).unwrap()
     } else {
         reference(x.as_tensor(), wt.as_tensor(), b.as_tensor(), stride, pad)
     };
@@ -50,20 +51,28 @@ fn run(fast: bool, shape: (usize, usize, usize, usize, usize), stride: usize, pa
 
 #[test]
 fn fast_conv_matches_candle_values_and_gradients() {
+    // Channels in multiples of 16 take the direct kernels (on AVX-512 CPUs), others im2col + GEMM;
+    // Kernels::Gemm pins GEMM for all.
     let shapes = [
         (1, 8, 8, 3, 4),      // batch 1
         (3, 13, 11, 5, 7),    // odd sizes, non-square
         (20, 16, 16, 16, 32), // more images than work groups
         (2, 5, 5, 3, 2),      // smaller than the kernel's reach
+        (1, 9, 7, 16, 16),    // direct: batch 1, odd sizes
+        (3, 11, 13, 32, 64),  // direct: odd sizes, 4 registers of output channels
+        (2, 6, 6, 48, 48),    // direct: 3 registers
+        (2, 12, 10, 3, 16),   // direct forward and weights, GEMM input gradient (3 input channels)
     ];
-    for shape in shapes {
-        for (stride, pad) in [(2, 2), (1, 0), (2, 0)] {
-            if shape.1 + 2 * pad < 5 {
-                continue;
-            }
-            let (f, r) = (run(true, shape, stride, pad), run(false, shape, stride, pad));
-            for (i, what) in ["output", "input grad", "weight grad", "bias grad"].iter().enumerate() {
-                assert_close(&f[i], &r[i], &format!("{shape:?} stride {stride} pad {pad}: {what}"));
+    for kernels in [Kernels::Best, Kernels::Gemm] {
+        for shape in shapes {
+            for (stride, pad) in [(2, 2), (1, 0), (2, 0), (1, 2)] {
+                if shape.1 + 2 * pad < 5 {
+                    continue;
+                }
+                let (f, r) = (run(Some(kernels), shape, stride, pad), run(None, shape, stride, pad));
+                for (i, what) in ["output", "input grad", "weight grad", "bias grad"].iter().enumerate() {
+                    assert_close(&f[i], &r[i], &format!("{kernels:?} {shape:?} stride {stride} pad {pad}: {what}"));
+                }
             }
         }
     }
@@ -74,7 +83,7 @@ fn the_image_gets_no_gradient_but_the_weights_do() {
     let x = Var::from_tensor(&random(&[2, 8, 8, 3], 1, 1.0)).unwrap();
     let w = Var::from_tensor(&random(&[4, 3, 5, 5], 2, 0.3)).unwrap();
     let b = Var::from_tensor(&random(&[4], 3, 0.1)).unwrap();
-    let y = conv_relu(x.as_tensor(), w.as_tensor(), b.as_tensor(), 2, 2, false).unwrap();
+    let y = conv_relu(x.as_tensor(), w.as_tensor(), b.as_tensor(), (2, 2), false, Kernels::Best).unwrap();
     let grads = y.sum_all().unwrap().backward().unwrap();
     assert!(grads.get(&x).is_none());
     assert!(grads.get(&w).is_some() && grads.get(&b).is_some());
@@ -82,12 +91,48 @@ fn the_image_gets_no_gradient_but_the_weights_do() {
 
 #[test]
 fn results_do_not_depend_on_the_thread_count() {
-    let in_pool = |threads: usize| {
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
-        pool.install(|| run(true, (37, 16, 16, 16, 32), 2, 2))
-    };
-    let (one, two) = (in_pool(1), in_pool(2));
-    assert_eq!(one, two, "1 and 2 threads must give the same bits");
+    for kernels in [Kernels::Best, Kernels::Gemm] {
+        let in_pool = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            let layer = pool.install(|| run(Some(kernels), (37, 16, 16, 16, 32), 2, 2));
+            let stack = pool.install(|| encoder_grads(Some(kernels), 37, 20));
+            (layer, stack)
+        };
+        let (one, three) = (in_pool(1), in_pool(3));
+        assert_eq!(one.0, three.0, "{kernels:?} layer: 1 and 3 threads must give the same bits");
+        assert_eq!(one.1, three.1, "{kernels:?} stack: 1 and 3 threads must give the same bits");
+    }
+}
+
+/// The encoder's output and every parameter's gradient of sum(s_p * r), for `n` random frames
+/// of `size` px: through the fast op with `kernels`, or plain candle ops (None).
+fn encoder_grads(kernels: Option<Kernels>, n: usize, size: usize) -> Vec<Vec<f32>> {
+    let shape = EncoderShape { image_size: size, state_dim: 5 };
+    let mut enc = Encoder::new(shape, 7, DType::F32, &Device::Cpu).unwrap();
+    enc.reference = kernels.is_none();
+    enc.kernels = kernels.unwrap_or_default();
+    let images = (random(&[n, size, size, 3], 5, 0.5) + 0.5).unwrap();
+    let sp = enc.forward(&images).unwrap();
+    let r = random(sp.dims(), 6, 1.0);
+    let grads = (&sp * &r).unwrap().sum_all().unwrap().backward().unwrap();
+    let mut out = vec![flat(&sp)];
+    out.extend(enc.params.iter().map(|(_, v)| flat(grads.get(v).unwrap())));
+    out
+}
+
+#[test]
+fn the_fused_encoder_matches_plain_candle_on_odd_sizes_and_batch_1() {
+    // The convolutions and fc1 as one op (depth first on the direct kernels, or layer by layer
+    // on GEMMs) against candle's conv2d and matmul: output and all 12 parameter gradients.
+    for kernels in [Kernels::Best, Kernels::Gemm] {
+        for (n, size) in [(1, 17), (3, 13), (2, 20), (5, 9)] {
+            let (f, r) = (encoder_grads(Some(kernels), n, size), encoder_grads(None, n, size));
+            assert_eq!(f.len(), 13);
+            for (i, (a, b)) in f.iter().zip(&r).enumerate() {
+                assert_close(a, b, &format!("{kernels:?} batch {n} size {size}: tensor {i}"));
+            }
+        }
+    }
 }
 
 #[test]
