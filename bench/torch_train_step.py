@@ -89,11 +89,12 @@ def main():
         opt.step()
         if i > 0:
             times.append(time.perf_counter() - start)
-    med = statistics.median(times)
+    med, best = statistics.median(times), min(times)
     n = b * t
     print(f"torch {torch.__version__} train step {args.size}x{args.size}, batch {b}x{t} = {n} images, "
           f"{'channels_last' if args.channels_last else 'NCHW'}, {args.threads} threads: "
-          f"median {med * 1e3:.1f} ms/step, {n / med:.0f} images/s, {3 * forward_flops(args.size) * n / med / 1e9:.1f} GFLOP/s")
+          f"median {med * 1e3:.1f} ms/step, {n / med:.0f} images/s, {3 * forward_flops(args.size) * n / med / 1e9:.1f} GFLOP/s; "
+          f"best {n / best:.0f} images/s")
 
 
 if __name__ == "__main__":

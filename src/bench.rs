@@ -93,13 +93,15 @@ pub fn train_bench(size: usize, steps: usize, batch_sequences: usize, alpha: f64
         }
     }
     times.sort_by(f64::total_cmp);
-    let median = times[times.len() / 2];
+    let (median, best) = (times[times.len() / 2], times[0]);
+    // The best step too: on a shared machine the median moves with the neighbours' load.
     Ok(format!(
-        "train step {size}x{size}, batch {batch_sequences}x{} = {images} images, alpha {alpha}: median {:.1} ms/step over {steps} steps, {:.0} images/s, {:.1} GFLOP/s\n",
+        "train step {size}x{size}, batch {batch_sequences}x{} = {images} images, alpha {alpha}: median {:.1} ms/step over {steps} steps, {:.0} images/s, {:.1} GFLOP/s; best {:.0} images/s\n",
         cfg.sequence_length,
         median * 1e3,
         images / median,
-        flops / median / 1e9
+        flops / median / 1e9,
+        images / best
     ))
 }
 

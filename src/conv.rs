@@ -107,13 +107,13 @@ fn slice<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
     Ok(&s.as_slice::<f32>()?[l.start_offset()..l.start_offset() + l.shape().elem_count()])
 }
 
-/// Runs `f` on the CPU slice of a contiguous f32 tensor.
-fn with_slice<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
+/// Runs `f` on the CPU slice of an f32 tensor (made contiguous first), without copying it out.
+pub fn with_slice<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
     let t = t.contiguous()?;
     let (storage, layout) = t.storage_and_layout();
     match &*storage {
         Storage::Cpu(s) => f(slice(s, layout)?),
-        _ => candle_core::bail!("conv_relu runs on the CPU only"),
+        _ => candle_core::bail!("expected a tensor on the CPU"),
     }
 }
 
@@ -550,8 +550,6 @@ pub struct ConvStack {
     pub kernels: Kernels,
     /// Each conv layer's output (NHWC), the features (NCHW) and the dense output.
     saved: std::sync::Mutex<Vec<Vec<f32>>>,
-    /// On the direct kernels, each conv layer's zero-padded input.
-    padded: std::sync::Mutex<Vec<Vec<f32>>>,
 }
 
 pub fn conv_stack(
@@ -563,8 +561,8 @@ pub fn conv_stack(
     kernels: Kernels,
 ) -> Result<Tensor> {
     let dense = dense_weight.dim(0)?;
-    let (saved, padded) = (std::sync::Mutex::new(Vec::new()), std::sync::Mutex::new(Vec::new()));
-    let op = ConvStack { layers: layers.to_vec(), kernel, stride, pad, dense, kernels, saved, padded };
+    let saved = std::sync::Mutex::new(Vec::new());
+    let op = ConvStack { layers: layers.to_vec(), kernel, stride, pad, dense, kernels, saved };
     x.contiguous()?.apply_op3(&packed.contiguous()?, &dense_weight.contiguous()?, op)
 }
 
@@ -696,46 +694,51 @@ fn image_groups(n: usize) -> Vec<Range<usize>> {
 }
 
 /// Every conv layer on the direct kernels, depth first: each image goes through all layers
-/// before the next, so a layer reads its input from cache. Returns each layer's output and its
-/// zero-padded input (kept for the weight gradients, so the backward pass pads nothing).
+/// before the next, so a layer reads its input from cache. Returns each layer's output.
+/// (Keeping the padded inputs for the backward pass instead of padding again there was 10%
+/// slower: more memory traffic.)
 #[cfg(target_arch = "x86_64")]
-fn stack_forward_direct(x: &[f32], gs: &[Geometry], params: &[(&[f32], &[f32])]) -> (Vec<Vec<f32>>, Vec<Vec<f32>>) {
+fn stack_forward_direct(x: &[f32], gs: &[Geometry], params: &[(&[f32], &[f32])]) -> Vec<Vec<f32>> {
     let mats: Vec<Vec<f32>> = gs.iter().zip(params).map(|(g, (w, _))| weights_matrix(w, g)).collect();
     let outs: Vec<usize> = gs.iter().map(|g| g.ho * g.wo * g.cout).collect();
-    let pads: Vec<usize> = gs.iter().map(direct::padded_len).collect();
     let n = gs[0].n;
-    // Written in full: outputs by the kernels, padded inputs by pad_into.
-    let mut ys: Vec<Vec<f32>> = outs.iter().map(|len| reused(n * len)).collect();
-    let mut xps: Vec<Vec<f32>> = pads.iter().map(|len| reused(n * len)).collect();
+    let mut ys: Vec<Vec<f32>> = outs.iter().map(|len| reused(n * len)).collect(); // written in full
     let plan = image_groups(n);
     let in_img = gs[0].h * gs[0].w * gs[0].cin;
-    let y_parts = group_slices(ys.iter_mut().map(|y| y.as_mut_slice()).collect(), &outs, &plan);
-    let xp_parts = group_slices(xps.iter_mut().map(|y| y.as_mut_slice()).collect(), &pads, &plan);
-    y_parts.into_par_iter().zip(xp_parts).zip(&plan).for_each(|((mut y, mut xp), imgs)| {
-        for i in 0..imgs.len() {
-            let n = imgs.start + i;
-            for l in 0..gs.len() {
-                let (below, above) = y.split_at_mut(l);
-                let input: &[f32] = if l == 0 {
-                    &x[n * in_img..(n + 1) * in_img]
-                } else {
-                    &below[l - 1][i * outs[l - 1]..][..outs[l - 1]]
-                };
-                let padded = &mut xp[l][i * pads[l]..(i + 1) * pads[l]];
-                direct::pad_into(input, &gs[l], padded);
-                direct::forward(padded, &gs[l], &mats[l], params[l].1, &mut above[0][i * outs[l]..(i + 1) * outs[l]]);
+    let parts = group_slices(ys.iter_mut().map(|y| y.as_mut_slice()).collect(), &outs, &plan);
+    parts.into_par_iter().zip(&plan).for_each(|(mut y, imgs)| {
+        SCRATCH.with_borrow_mut(|[xp, _, _]| {
+            for i in 0..imgs.len() {
+                let n = imgs.start + i;
+                for l in 0..gs.len() {
+                    let (below, above) = y.split_at_mut(l);
+                    let input: &[f32] = if l == 0 {
+                        &x[n * in_img..(n + 1) * in_img]
+                    } else {
+                        &below[l - 1][i * outs[l - 1]..][..outs[l - 1]]
+                    };
+                    let padded = direct::sized(xp, direct::padded_len(&gs[l]));
+                    direct::pad_into(input, &gs[l], padded);
+                    direct::forward(
+                        padded,
+                        &gs[l],
+                        &mats[l],
+                        params[l].1,
+                        &mut above[0][i * outs[l]..(i + 1) * outs[l]],
+                    );
+                }
             }
-        }
+        })
     });
-    (ys, xps)
+    ys
 }
 
 /// The backward pass of [`stack_forward_direct`], depth first per image: the gradient a layer
-/// passes down never leaves the cache. `xps` are the layers' padded inputs and `ys` their
-/// outputs from the forward pass, `gr` the top output's gradient (NHWC). Returns each layer's (weight gradient in PyTorch layout, bias gradient).
+/// passes down never leaves the cache. `x` is the input, `ys` the layers' outputs from the
+/// forward pass, `gr` the top output's gradient (NHWC). Returns each layer's (weight gradient in PyTorch layout, bias gradient).
 #[cfg(target_arch = "x86_64")]
 fn stack_backward_direct(
-    xps: &[Vec<f32>],
+    x: &[f32],
     ys: &[Vec<f32>],
     gr: &[f32],
     gs: &[Geometry],
@@ -746,14 +749,13 @@ fn stack_backward_direct(
     let plan = image_groups(gs[0].n);
     let in_img = |l: usize| gs[l].h * gs[l].w * gs[l].cin;
     let out_img = |l: usize| gs[l].ho * gs[l].wo * gs[l].cout;
-    let pads: Vec<usize> = gs.iter().map(direct::padded_len).collect();
     // Per group: every layer's partial dW ((ky, kx, c_in) x c_out) and db, summed in group order.
     type Grads = Vec<(Vec<f32>, Vec<f32>)>;
     let partials: Vec<Grads> = plan
         .par_iter()
         .map(|imgs| {
             let mut acc: Grads = gs.iter().map(|g| (vec![0f32; g.kdim() * g.cout], vec![0f32; g.cout])).collect();
-            SCRATCH.with_borrow_mut(|[_, _, dzp]| {
+            SCRATCH.with_borrow_mut(|[xp, _, dzp]| {
                 // dz of each layer for the current image (the output gradient where the output is
                 // positive), allocated once per group.
                 let mut dz: Vec<Vec<f32>> = (0..gs.len()).map(|l| vec![0f32; out_img(l)]).collect();
@@ -764,7 +766,13 @@ fn stack_backward_direct(
                         *d = if *y > 0.0 { *g } else { 0.0 };
                     }
                     for l in (0..gs.len()).rev() {
-                        let padded = &xps[l][n * pads[l]..(n + 1) * pads[l]];
+                        let input: &[f32] = if l == 0 {
+                            &x[n * in_img(0)..(n + 1) * in_img(0)]
+                        } else {
+                            &ys[l - 1][n * in_img(l)..(n + 1) * in_img(l)]
+                        };
+                        let padded = direct::sized(xp, direct::padded_len(&gs[l]));
+                        direct::pad_into(input, &gs[l], padded);
                         let (below, here) = dz.split_at_mut(l);
                         let (dw, db) = &mut acc[l];
                         for row in here[0].chunks_exact(gs[l].cout) {
@@ -773,7 +781,6 @@ fn stack_backward_direct(
                         direct::weight_grad(padded, &gs[l], &here[0], dw);
                         if l > 0 {
                             // The layer below's dz: this input gradient, masked by its ReLU.
-                            let input = &ys[l - 1][n * in_img(l)..(n + 1) * in_img(l)];
                             direct::input_grad(&gs[l], &here[0], &wts[l], dzp, &mut below[l - 1], Some(input));
                         }
                     }
@@ -817,15 +824,12 @@ impl ConvStack {
         gs.iter().enumerate().all(|(l, g)| use_direct(g, l > 0, self.kernels))
     }
 
-    /// Each conv layer's output (NHWC); on the direct kernels their padded inputs go to
-    /// `self.padded`.
+    /// Each conv layer's output (NHWC).
     fn conv_forward(&self, x: &[f32], gs: &[Geometry], p: &[f32], offs: &[Spans]) -> Vec<Vec<f32>> {
         #[cfg(target_arch = "x86_64")]
         if self.direct(gs) {
             let params: Vec<(&[f32], &[f32])> = offs.iter().map(|(w, b)| (&p[w.clone()], &p[b.clone()])).collect();
-            let (ys, xps) = stack_forward_direct(x, gs, &params);
-            *self.padded.lock().unwrap() = xps;
-            return ys;
+            return stack_forward_direct(x, gs, &params);
         }
         let mut ys: Vec<Vec<f32>> = Vec::new();
         for (l, g) in gs.iter().enumerate() {
@@ -839,9 +843,7 @@ impl ConvStack {
 
 impl Drop for ConvStack {
     fn drop(&mut self) {
-        let saved = std::mem::take(&mut *self.saved.lock().unwrap());
-        let padded = std::mem::take(&mut *self.padded.lock().unwrap());
-        for v in saved.into_iter().chain(padded) {
+        for v in std::mem::take(&mut *self.saved.lock().unwrap()) {
             recycle(v);
         }
     }
@@ -921,8 +923,7 @@ impl candle_core::CustomOp3 for ConvStack {
                         #[cfg(target_arch = "x86_64")]
                         if self.direct(&gs) {
                             let weights: Vec<&[f32]> = offs.iter().map(|(w, _)| &p[w.clone()]).collect();
-                            let padded = self.padded.lock().unwrap();
-                            let grads = stack_backward_direct(&padded, &saved[..gs.len()], &dy, &gs, &weights);
+                            let grads = stack_backward_direct(x, &saved[..gs.len()], &dy, &gs, &weights);
                             for ((w, b), (dw, db)) in offs.iter().zip(grads) {
                                 dp[w.clone()].copy_from_slice(&dw);
                                 dp[b.clone()].copy_from_slice(&db);

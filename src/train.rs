@@ -378,17 +378,28 @@ impl Adam {
     /// The same update as the tensor ops above, in one pass over f32 slices on the CPU (the
     /// ops above allocate and sweep each parameter-sized tensor ten times).
     fn fused_step(&mut self, i: usize, var: &Var, g: &Tensor, (c1, c2): (f64, f64)) -> Result<()> {
-        let flat = |t: &Tensor| -> Result<Vec<f32>> { Ok(t.flatten_all()?.to_vec1::<f32>()?) };
-        let (g, mut m, mut v, mut p) = (flat(g)?, flat(&self.m[i])?, flat(&self.v[i])?, flat(var.as_tensor())?);
+        use crate::conv::with_slice;
         let (b1, b2, eps, lr) = (Self::B1 as f32, Self::B2 as f32, Self::EPS as f32, self.lr as f32);
         let (c1, c2) = (c1 as f32, c2 as f32);
-        for (((g, m), v), p) in g.iter().zip(&mut m).zip(&mut v).zip(&mut p) {
-            *m = b1 * *m + (1.0 - b1) * g;
-            *v = b2 * *v + (1.0 - b2) * g * g;
-            *p -= lr * ((*m / c1) / ((*v / c2).sqrt() + eps));
-        }
-        let shape = var.shape().clone();
-        let device = var.device().clone();
+        let n = g.elem_count();
+        let (mut m, mut v, mut p) = (Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n));
+        with_slice(g, |g| {
+            with_slice(&self.m[i], |m0| {
+                with_slice(&self.v[i], |v0| {
+                    with_slice(var.as_tensor(), |p0| {
+                        for k in 0..n {
+                            let mk = b1 * m0[k] + (1.0 - b1) * g[k];
+                            let vk = b2 * v0[k] + (1.0 - b2) * g[k] * g[k];
+                            m.push(mk);
+                            v.push(vk);
+                            p.push(p0[k] - lr * ((mk / c1) / ((vk / c2).sqrt() + eps)));
+                        }
+                        Ok(())
+                    })
+                })
+            })
+        })?;
+        let (shape, device) = (var.shape().clone(), var.device().clone());
         self.m[i] = Tensor::from_vec(m, shape.clone(), &device)?;
         self.v[i] = Tensor::from_vec(v, shape.clone(), &device)?;
         var.set(&Tensor::from_vec(p, shape, &device)?)?;

@@ -64,7 +64,7 @@ pub fn pad_into(img: &[f32], g: &Geometry, xp: &mut [f32]) {
 }
 
 /// Resizes a scratch buffer to `len` floats (contents arbitrary).
-fn sized(v: &mut Vec<f32>, len: usize) -> &mut [f32] {
+pub fn sized(v: &mut Vec<f32>, len: usize) -> &mut [f32] {
     v.resize(len, 0.0);
     &mut v[..len]
 }
