@@ -178,6 +178,25 @@ pub fn forward(xp: &[f32], g: &Geometry, wm: &[f32], b: &[f32], out: &mut [f32])
     }
 }
 
+/// One tap of a register block: acc[p][v] += x[p * stride] * w[16 v .. 16 v + 16] for the B
+/// pixels p and V registers v (the weights loaded once, each pixel's value broadcast).
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn tap<const V: usize, const B: usize>(acc: &mut [[__m512; V]; B], w: *const f32, x: *const f32, stride: usize) {
+    unsafe {
+        let mut wv = [_mm512_setzero_ps(); V];
+        for (v, r) in wv.iter_mut().enumerate() {
+            *r = _mm512_loadu_ps(w.add(16 * v));
+        }
+        for (p, a) in acc.iter_mut().enumerate() {
+            let xv = _mm512_set1_ps(*x.add(p * stride));
+            for v in 0..V {
+                a[v] = _mm512_fmadd_ps(xv, wv[v], a[v]);
+            }
+        }
+    }
+}
+
 /// How a forward block walks the padded input (strides in floats): kernel rows `rs` apart,
 /// consecutive output pixels' inputs `ps` apart, `kc` = k x c_in contiguous taps per kernel row.
 #[derive(Clone, Copy)]
@@ -212,16 +231,7 @@ unsafe fn fwd_block<const V: usize, const B: usize, const PS: usize>(
             let x = xr.add(ky * rs);
             let w = wm.add(ky * kc * cout);
             for j in 0..kc {
-                let mut wv = [_mm512_setzero_ps(); V];
-                for (v, r) in wv.iter_mut().enumerate() {
-                    *r = _mm512_loadu_ps(w.add(j * cout + 16 * v));
-                }
-                for (p, a) in acc.iter_mut().enumerate() {
-                    let xv = _mm512_set1_ps(*x.add(p * ps + j));
-                    for v in 0..V {
-                        a[v] = _mm512_fmadd_ps(xv, wv[v], a[v]);
-                    }
-                }
+                tap(&mut acc, w.add(j * cout), x.add(j), ps);
             }
         }
         let zero = _mm512_setzero_ps();
@@ -391,16 +401,7 @@ unsafe fn dx_block<const V: usize, const B: usize, const PS: usize>(
             let w = wt.add(wo);
             let d = dzp.add(zo + first);
             for co in 0..cout {
-                let mut wv = [_mm512_setzero_ps(); V];
-                for (v, r) in wv.iter_mut().enumerate() {
-                    *r = _mm512_loadu_ps(w.add(co * cin + 16 * v));
-                }
-                for (p, a) in acc.iter_mut().enumerate() {
-                    let dv = _mm512_set1_ps(*d.add(p * cout + co));
-                    for v in 0..V {
-                        a[v] = _mm512_fmadd_ps(dv, wv[v], a[v]);
-                    }
-                }
+                tap(&mut acc, w.add(co * cin), d.add(co), cout);
             }
         }
         let zero = _mm512_setzero_ps();
