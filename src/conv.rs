@@ -359,8 +359,6 @@ fn forward_layer(x: &[f32], g: &Geometry, w: &[f32], b: &[f32], kernels: Kernels
     y
 }
 
-/// Gradients of one layer from its input `x`, output `y` and output gradient `gr`:
-/// (input gradient if `input_grad`, weight gradient in PyTorch layout, bias gradient).
 /// How a layer's backward handles the ReLU masks between the layers of a stack: each layer
 /// masks the input gradient it passes down with its input (the lower layer's ReLU output) > 0,
 /// while that gradient is still in cache, so the lower layer reads the gradient once and not its
@@ -373,6 +371,8 @@ struct Masks {
     input: bool,
 }
 
+/// Gradients of one layer from its input `x`, output `y` and output gradient `gr`:
+/// (input gradient if `input_grad`, weight gradient in PyTorch layout, bias gradient).
 #[allow(clippy::too_many_arguments)]
 fn backward_layer(
     x: &[f32],
@@ -387,8 +387,9 @@ fn backward_layer(
     let (kd, cout, px) = (g.kdim(), g.cout, g.ho * g.wo);
     let chunk = (CHUNK_FLOATS / (px * kd)).max(1);
     let plan = groups(g.n, chunk);
-    let wmat = weights_matrix(w, g);
     let fast = use_direct(g, input_grad, kernels);
+    // The GEMM path's input gradient needs the weights as a matrix, the direct kernels w^T.
+    let wmat = if fast { Vec::new() } else { weights_matrix(w, g) };
     #[cfg(target_arch = "x86_64")]
     let wt = if fast && input_grad { direct::transposed_weights(w, g) } else { Vec::new() };
     let in_img = g.h * g.w * g.cin;
@@ -536,9 +537,10 @@ impl CustomOp3 for ConvRelu {
 /// The encoder's three conv layers and its first fully connected layer (+ ReLU) as one op:
 /// `x` (N x H x W x 3, NHWC), the small parameters packed into one flat tensor (w1, b1, w2, b2,
 /// w3, b3, fc1.bias, PyTorch layouts) and fc1.weight (D x F, over the features in (C, H, W)
-/// order; on its own, so the largest parameter is not copied into the pack). Nothing between the layers passes through candle's autograd: the large activations
-/// and their gradients (candle would build each gradient as zeros + add) live in recycled
-/// buffers, and only the N x `dense` output goes back to candle.
+/// order; on its own, so the largest parameter is not copied into the pack). Nothing between
+/// the layers passes through candle's autograd: the large activations and their gradients
+/// (candle would build each gradient as zeros + add) live in recycled buffers, and only the
+/// N x `dense` output goes back to candle.
 pub struct ConvStack {
     /// (c_in, c_out) per conv layer.
     pub layers: Vec<(usize, usize)>,
@@ -548,7 +550,7 @@ pub struct ConvStack {
     /// Units of the fully connected layer.
     pub dense: usize,
     pub kernels: Kernels,
-    /// Each conv layer's output (NHWC), the features (NCHW) and the dense output.
+    /// Each conv layer's output (NHWC) and the features (NCHW); the dense output is the op's.
     saved: std::sync::Mutex<Vec<Vec<f32>>>,
 }
 
@@ -735,7 +737,8 @@ fn stack_forward_direct(x: &[f32], gs: &[Geometry], params: &[(&[f32], &[f32])])
 
 /// The backward pass of [`stack_forward_direct`], depth first per image: the gradient a layer
 /// passes down never leaves the cache. `x` is the input, `ys` the layers' outputs from the
-/// forward pass, `gr` the top output's gradient (NHWC). Returns each layer's (weight gradient in PyTorch layout, bias gradient).
+/// forward pass, `gr` the top output's gradient (NHWC). Returns each layer's (weight gradient
+/// in PyTorch layout, bias gradient).
 #[cfg(target_arch = "x86_64")]
 fn stack_backward_direct(
     x: &[f32],
@@ -885,7 +888,6 @@ impl candle_core::CustomOp3 for ConvStack {
         saved.push(y);
         let out = dense_forward(&features, dense_w, &p[dense_b], nf, self.dense);
         saved.push(features);
-        saved.push(out.clone());
         *self.saved.lock().unwrap() = saved;
         Ok((CpuStorage::F32(out), Shape::from((last.n, self.dense))))
     }
@@ -895,7 +897,7 @@ impl candle_core::CustomOp3 for ConvStack {
         x: &Tensor,
         packed: &Tensor,
         dense_weight: &Tensor,
-        _res: &Tensor,
+        res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let gs = self.geometries(x.shape())?;
@@ -903,7 +905,7 @@ impl candle_core::CustomOp3 for ConvStack {
         let nf = last.ho * last.wo * last.cout;
         let (offs, dense_b) = self.offsets();
         let saved = self.saved.lock().unwrap();
-        if saved.len() != gs.len() + 2 {
+        if saved.len() != gs.len() + 1 {
             candle_core::bail!("conv_stack: backward without a forward");
         }
         let mut dp = vec![0f32; packed.elem_count()];
@@ -912,8 +914,9 @@ impl candle_core::CustomOp3 for ConvStack {
             with_slice(packed, |p| {
                 with_slice(dense_weight, |dense_w| {
                     with_slice(grad, |gr| {
-                        let (features, out) = (&saved[gs.len()], &saved[gs.len() + 1]);
-                        let (df, dw, db) = dense_backward(features, out, gr, dense_w, nf, self.dense);
+                        let (df, dw, db) = with_slice(res, |out| {
+                            Ok(dense_backward(&saved[gs.len()], out, gr, dense_w, nf, self.dense))
+                        })?;
                         dense_dw = dw;
                         dp[dense_b.clone()].copy_from_slice(&db);
                         // Back to NHWC for the conv layers.

@@ -105,8 +105,8 @@ impl Encoder {
         let mut x = images.clone();
         let mut first_dense = 3;
         if fast {
-            // The convolutions and fc1 in one op (crate::conv), from the NHWC frames.
-            // Conv weights and biases and fc1's bias in one flat tensor; fc1's weight on its own.
+            // The convolutions and fc1 in one op (crate::conv), from the NHWC frames: conv
+            // weights and biases and fc1's bias packed in one flat tensor, fc1's weight apart.
             let small = [0, 1, 2, 3, 4, 5, 7].map(|i| self.param(i).flatten_all());
             let small = small.into_iter().collect::<candle_core::Result<Vec<_>>>()?;
             let mut layers = Vec::new();

@@ -69,6 +69,22 @@ pub fn sized(v: &mut Vec<f32>, len: usize) -> &mut [f32] {
     &mut v[..len]
 }
 
+/// Runs `f(i, padded image)` for the images `imgs` of `x` in order, padding each into `scratch`.
+fn each_padded(
+    x: &[f32],
+    g: &Geometry,
+    imgs: std::ops::Range<usize>,
+    scratch: &mut Vec<f32>,
+    mut f: impl FnMut(usize, &[f32]),
+) {
+    let inp = g.h * g.w * g.cin;
+    for (i, n) in imgs.enumerate() {
+        let xp = sized(scratch, padded_len(g));
+        pad_into(&x[n * inp..(n + 1) * inp], g, xp);
+        f(i, xp);
+    }
+}
+
 /// [`forward`] for the images `imgs` of `x`, padding each into `scratch`; `out` holds their
 /// outputs in order.
 pub fn forward_images(
@@ -79,12 +95,8 @@ pub fn forward_images(
     scratch: &mut Vec<f32>,
     out: &mut [f32],
 ) {
-    let (inp, outp) = (g.h * g.w * g.cin, g.ho * g.wo * g.cout);
-    for (i, n) in imgs.enumerate() {
-        let xp = sized(scratch, padded_len(g));
-        pad_into(&x[n * inp..(n + 1) * inp], g, xp);
-        forward(xp, g, wm, b, &mut out[i * outp..(i + 1) * outp]);
-    }
+    let outp = g.ho * g.wo * g.cout;
+    each_padded(x, g, imgs, scratch, |i, xp| forward(xp, g, wm, b, &mut out[i * outp..(i + 1) * outp]));
 }
 
 /// [`weight_grad`] summed over the images `imgs` of `x` (`dz` holds their masked output
@@ -97,12 +109,8 @@ pub fn weight_grad_images(
     scratch: &mut Vec<f32>,
     dwm: &mut [f32],
 ) {
-    let (inp, outp) = (g.h * g.w * g.cin, g.ho * g.wo * g.cout);
-    for (i, n) in imgs.enumerate() {
-        let xp = sized(scratch, padded_len(g));
-        pad_into(&x[n * inp..(n + 1) * inp], g, xp);
-        weight_grad(xp, g, &dz[i * outp..(i + 1) * outp], dwm);
-    }
+    let outp = g.ho * g.wo * g.cout;
+    each_padded(x, g, imgs, scratch, |i, xp| weight_grad(xp, g, &dz[i * outp..(i + 1) * outp], dwm));
 }
 
 /// Pixel blocks of a row of `len` pixels: full blocks of `p`, then tails of 8, 4, 2 and 1.
