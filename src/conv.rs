@@ -273,7 +273,7 @@ thread_local! {
 /// dst (m x n, row-major) = a (m x k) b (k x n) (+ dst if `accumulate`), with a and b given
 /// by element strides (row stride, column stride), on the calling thread.
 #[allow(clippy::too_many_arguments)]
-fn matmul(
+pub(crate) fn matmul(
     m: usize,
     n: usize,
     k: usize,

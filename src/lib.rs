@@ -21,6 +21,7 @@ pub mod encoder;
 pub mod episode;
 pub mod inspect;
 pub mod mcap_file;
+pub mod mlp;
 pub mod nfq;
 pub mod pipeline;
 pub mod plot;

@@ -15,14 +15,13 @@ use std::sync::Arc;
 
 use anyhow::{Context, Result, ensure};
 use arrow_array::{ArrayRef, Float64Array, RecordBatch, StringArray, UInt64Array};
-use candle_core::{DType, Device, Tensor, Var};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::encode::{self, Encoded};
+use crate::mlp::{self, Mlp};
 use crate::task::Task;
-use crate::train::Adam;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -75,6 +74,7 @@ fn normalise(x: &[f64], d: usize, (mean, std): &(Vec<f64>, Vec<f64>)) -> Vec<f64
 }
 
 /// An MLP regressor trained with Adam on MSE; returns test predictions (n_test x d_out).
+/// Single-threaded (see [`crate::mlp`]), so the probe fits its representations side by side.
 pub fn regress(
     cfg: &ProbeConfig,
     x_train: &[f64],
@@ -83,51 +83,35 @@ pub fn regress(
     d_in: usize,
     d_out: usize,
 ) -> Result<Vec<f64>> {
-    let dev = Device::Cpu;
     let n = x_train.len() / d_in;
     ensure!(n >= 2, "probe needs at least 2 training samples");
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
-    let mut params: Vec<(String, Var)> = Vec::new();
-    let mut fan_in = d_in;
-    for (l, fan_out) in (0..cfg.layers).map(|_| cfg.hidden).chain([d_out]).enumerate() {
-        let bound = 1.0 / (fan_in as f64).sqrt();
-        let w: Vec<f32> = (0..fan_in * fan_out).map(|_| rng.random_range(-bound..bound) as f32).collect();
-        let b: Vec<f32> = (0..fan_out).map(|_| rng.random_range(-bound..bound) as f32).collect();
-        params.push((format!("l{l}.weight"), Var::from_tensor(&Tensor::from_vec(w, (fan_in, fan_out), &dev)?)?));
-        params.push((format!("l{l}.bias"), Var::from_tensor(&Tensor::from_vec(b, fan_out, &dev)?)?));
-        fan_in = fan_out;
-    }
-    let forward = |x: &Tensor| -> Result<Tensor> {
-        let mut h = x.clone();
-        for l in 0..=cfg.layers {
-            h = h.matmul(params[2 * l].1.as_tensor())?.broadcast_add(params[2 * l + 1].1.as_tensor())?;
-            if l < cfg.layers {
-                h = h.relu()?;
-            }
-        }
-        Ok(h)
-    };
+    let sizes: Vec<usize> = [d_in].into_iter().chain((0..cfg.layers).map(|_| cfg.hidden)).chain([d_out]).collect();
+    let mut net = Mlp::new(&sizes, &mut rng);
+    let mut adam = mlp::Adam::new(&net, cfg.learning_rate);
     let to_f32 = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
-    let mut adam = Adam::new(&params, cfg.learning_rate)?;
+    let (x_train, y_train) = (to_f32(x_train), to_f32(y_train));
     let mut order: Vec<usize> = (0..n).collect();
     let bs = cfg.batch_size.min(n).max(1);
-    for _ in 0..cfg.epochs {
+    let (mut xb, mut yb) = (Vec::with_capacity(bs * d_in), Vec::with_capacity(bs * d_out));
+    for epoch in 0..cfg.epochs {
         for i in (1..n).rev() {
             order.swap(i, rng.random_range(0..=i));
         }
         for chunk in order.chunks(bs) {
-            let xb: Vec<f64> = chunk.iter().flat_map(|&r| x_train[r * d_in..(r + 1) * d_in].iter().copied()).collect();
-            let yb: Vec<f64> =
-                chunk.iter().flat_map(|&r| y_train[r * d_out..(r + 1) * d_out].iter().copied()).collect();
-            let xb = Tensor::from_vec(to_f32(&xb), (chunk.len(), d_in), &dev)?;
-            let yb = Tensor::from_vec(to_f32(&yb), (chunk.len(), d_out), &dev)?;
-            let loss = (forward(&xb)? - yb)?.sqr()?.mean_all()?;
-            adam.step(&params, &loss.backward()?)?;
+            xb.clear();
+            yb.clear();
+            for &r in chunk {
+                xb.extend_from_slice(&x_train[r * d_in..(r + 1) * d_in]);
+                yb.extend_from_slice(&y_train[r * d_out..(r + 1) * d_out]);
+            }
+            let (loss, grads) = net.mse_gradient(&xb, &yb, chunk.len());
+            ensure!(loss.is_finite(), "probe regressor: the training loss became {loss} in epoch {epoch}");
+            adam.step(&mut net, &grads);
         }
     }
-    let nt = x_test.len() / d_in;
-    let pred = forward(&Tensor::from_vec(to_f32(x_test), (nt, d_in), &dev)?)?;
-    Ok(pred.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?)
+    let pred = net.forward(&to_f32(x_test), x_test.len() / d_in);
+    Ok(pred.into_iter().map(f64::from).collect())
 }
 
 /// Per target: mean squared error of predictions (both n x d).
@@ -297,19 +281,28 @@ pub fn probe(encode_dir: &Path, out: &Path, cfg: &ProbeConfig) -> Result<ProbeRe
     let camera = meta["camera"].as_str().unwrap_or_default().to_string();
     let targets: Vec<String> = task.target_names().iter().map(|s| s.to_string()).collect();
     let dy = targets.len();
-    let mut results = Vec::new();
-    let mut truth = None;
+    // Per representation: (name, states train, targets train, states test, targets test, dim).
+    let mut inputs = Vec::new();
     for name in encode::ENCODERS {
         let tr = encode::read(&encode_dir.join(format!("{name}_train.parquet")))?;
         let te = encode::read(&encode_dir.join(format!("{name}_test.parquet")))?;
         let (s_tr, y_tr) = rows(&tr, &targets)?;
         let (s_te, y_te) = rows(&te, &targets)?;
-        results.push(probe_states(cfg, name, &s_tr, &y_tr, &s_te, &y_te, 2 * tr.k, dy)?);
-        truth.get_or_insert((y_tr, y_te));
+        inputs.push((name.to_string(), s_tr, y_tr, s_te, y_te, 2 * tr.k));
     }
     // The sanity row: the true state itself as the representation (should be near zero).
-    let (y_tr, y_te) = truth.context("no encoded tables")?;
-    results.push(probe_states(cfg, "true_state", &y_tr, &y_tr, &y_te, &y_te, dy, dy)?);
+    let (_, _, y_tr, _, y_te, _) = inputs.first().context("no encoded tables")?.clone();
+    inputs.push(("true_state".into(), y_tr.clone(), y_tr, y_te.clone(), y_te, dy));
+    // Each regressor runs on one thread of its own (results do not depend on scheduling).
+    let results: Vec<ProbeResult> = std::thread::scope(|scope| {
+        let handles: Vec<_> = inputs
+            .iter()
+            .map(|(name, s_tr, y_tr, s_te, y_te, ds)| {
+                scope.spawn(move || probe_states(cfg, name, s_tr, y_tr, s_te, y_te, *ds, dy))
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().expect("probe thread panicked")).collect::<Result<_>>()
+    })?;
 
     std::fs::create_dir_all(out)?;
     let mut rows_: Vec<(String, String, f64, String)> = Vec::new();

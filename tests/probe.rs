@@ -110,3 +110,48 @@ fn encode_writes_one_row_per_frame_with_the_documented_columns() {
     let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
     assert_eq!(bits(&back.v), bits(&e.v));
 }
+
+#[test]
+fn regressor_gradients_match_candle_autograd() {
+    use candle_core::{Tensor, Var};
+    use pve::mlp::Mlp;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    let (n, sizes) = (7, [3, 5, 4, 2]);
+    let net = Mlp::new(&sizes, &mut rng);
+    let x: Vec<f32> = (0..n * sizes[0]).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let y: Vec<f32> = (0..n * sizes[3]).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let (loss, grads) = net.mse_gradient(&x, &y, n);
+
+    let dev = Device::Cpu;
+    let vars: Vec<(Var, Var)> = (0..3)
+        .map(|l| {
+            let w = Tensor::from_vec(net.weights[l].clone(), (sizes[l], sizes[l + 1]), &dev).unwrap();
+            let b = Tensor::from_vec(net.biases[l].clone(), sizes[l + 1], &dev).unwrap();
+            (Var::from_tensor(&w).unwrap(), Var::from_tensor(&b).unwrap())
+        })
+        .collect();
+    let mut h = Tensor::from_vec(x.clone(), (n, sizes[0]), &dev).unwrap();
+    for (l, (w, b)) in vars.iter().enumerate() {
+        h = h.matmul(w.as_tensor()).unwrap().broadcast_add(b.as_tensor()).unwrap();
+        if l < 2 {
+            h = h.relu().unwrap();
+        }
+    }
+    assert!(
+        net.forward(&x, n)
+            .iter()
+            .zip(h.flatten_all().unwrap().to_vec1::<f32>().unwrap())
+            .all(|(a, b)| (a - b).abs() < 1e-6)
+    );
+    let want = (h - Tensor::from_vec(y, (n, sizes[3]), &dev).unwrap()).unwrap().sqr().unwrap().mean_all().unwrap();
+    assert!((want.to_scalar::<f32>().unwrap() - loss).abs() < 1e-6);
+    let store = want.backward().unwrap();
+    let close = |got: &[f32], t: &Tensor| {
+        let t = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        got.len() == t.len() && got.iter().zip(&t).all(|(a, b)| (a - b).abs() < 1e-6 + 1e-4 * b.abs())
+    };
+    for (l, (w, b)) in vars.iter().enumerate() {
+        assert!(close(&grads.weights[l], store.get(w).unwrap()), "layer {l} weight gradient");
+        assert!(close(&grads.biases[l], store.get(b).unwrap()), "layer {l} bias gradient");
+    }
+}
