@@ -44,9 +44,9 @@ impl Weights {
     }
 }
 
-/// When a phase has converged: the validation loss (fixed reference weights) has not improved
-/// by `min_improvement` (relative) over its best for `patience` evaluations, after at least
-/// `min_steps`; a phase never runs more than `max_steps`.
+/// When a phase has converged: the validation loss (the training objective, on held-out
+/// episodes) has not improved by `min_improvement` (relative) over its best for `patience`
+/// evaluations, after at least `min_steps`; a phase never runs more than `max_steps`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Convergence {
@@ -485,6 +485,10 @@ pub struct Progress {
     /// Best validation loss of the current phase (None before the first counted evaluation).
     pub best_val: Option<f64>,
     pub evals_since_best: usize,
+    /// The weights `best_val` was measured with: when auto weights change the objective, the
+    /// plateau test starts again.
+    #[serde(default)]
+    pub best_val_weights: BTreeMap<Prior, f64>,
     pub weights: BTreeMap<Prior, f64>,
     /// auto weights: per prior, the sum of ln(balancing weight) and the number of measurements
     /// so far; a prior whose count reached `auto_calibration` keeps its weight.
@@ -531,6 +535,7 @@ impl Trainer {
             phase_start: 0,
             best_val: None,
             evals_since_best: 0,
+            best_val_weights: BTreeMap::new(),
             weights,
             calibration: BTreeMap::new(),
             wall_s: 0.0,
@@ -680,19 +685,18 @@ impl Trainer {
         Ok(out)
     }
 
-    /// Validation loss for the convergence test, with fixed reference weights (the manual
-    /// weights, or 1 for every active prior in auto mode) so it only moves when the encoder does.
+    /// Validation loss for the convergence test: the objective being trained (the current
+    /// weights) on held-out episodes. (Auto weights were once validated at unit weights: once
+    /// slowness was calibrated down to ~0.01 the states spread, that loss rose, and every phase
+    /// stopped at its earliest step.)
     pub fn validation_loss(&self, data: &TrainData) -> Result<f64> {
         let episodes = if data.validation.is_empty() { &data.train } else { &data.validation };
-        let reference = match &self.cfg.weights {
-            Weights::Manual(w) => w.clone(),
-            Weights::Auto | Weights::Paper => self.cfg.active(self.task).into_iter().map(|p| (p, 1.0)).collect(),
-        };
+        let reference = &self.progress.weights;
         let mut sum = 0.0;
         for i in 0..self.cfg.validation_batches {
             let batch = sample_batch(episodes, &self.cfg, VALIDATION_STREAM, i as u64, &self.device)?;
             let ls = losses(&self.enc, &batch, self.alpha(), &self.cfg.active(self.task))?;
-            sum += scalar(&weighted_sum(&ls, &reference)?)?;
+            sum += scalar(&weighted_sum(&ls, reference)?)?;
         }
         Ok(sum / self.cfg.validation_batches.max(1) as f64)
     }
@@ -704,6 +708,12 @@ impl Trainer {
         // In phase 2 the plateau test starts once alpha has reached its final value.
         let ramp = if p.phase == 2 { self.cfg.ramp_steps as u64 } else { 0 };
         let into = p.step + 1 - p.phase_start;
+        if p.best_val_weights != p.weights {
+            // A new objective (auto weights were calibrated): its own best, its own patience.
+            p.best_val = None;
+            p.evals_since_best = 0;
+            p.best_val_weights = p.weights.clone();
+        }
         if into > ramp {
             // Improvement: below the best by at least min_improvement of its magnitude.
             let improved = p.best_val.is_none_or(|best| val < best - c.min_improvement * best.abs());

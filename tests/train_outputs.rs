@@ -208,6 +208,13 @@ fn auto_weights_balance_the_gradient_norms_then_hold() {
     }
     assert_eq!(t.progress.weights[&Prior::Variation], 1.0);
     assert!(!t.progress.weights.contains_key(&Prior::Controllability), "not a pendulum prior");
+    // The convergence test validates the objective being trained: with every weight doubled
+    // the validation loss doubles; the plateau's best was measured with the final weights.
+    assert_eq!(t.progress.best_val_weights, t.progress.weights);
+    let val = t.validation_loss(&data).unwrap();
+    t.progress.weights.values_mut().for_each(|w| *w *= 2.0);
+    let doubled = t.validation_loss(&data).unwrap();
+    assert!((doubled / val - 2.0).abs() < 1e-5, "validation {val} -> {doubled} with doubled weights");
 }
 
 fn train_err(data: &Path, out: &Path, cfg: &TrainConfig, extra: &[&str]) -> String {
