@@ -48,7 +48,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     ];
     let encode_files =
         ["src/encode.rs", "src/encoder.rs", "src/conv.rs", "src/dataset.rs", "src/mcap_file.rs", "Cargo.lock"];
-    let probe_files = ["src/probe.rs", "src/encode.rs", "src/train.rs", "Cargo.lock"];
+    let probe_files = ["src/probe.rs", "src/mlp.rs", "src/conv.rs", "src/encode.rs", "Cargo.lock"];
     let nfq_files = [
         "src/nfq.rs",
         "src/control.rs",

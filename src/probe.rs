@@ -85,6 +85,7 @@ pub fn regress(
 ) -> Result<Vec<f64>> {
     let n = x_train.len() / d_in;
     ensure!(n >= 2, "probe needs at least 2 training samples");
+    ensure!(!x_test.is_empty(), "probe needs at least 1 test sample");
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
     let sizes: Vec<usize> = [d_in].into_iter().chain((0..cfg.layers).map(|_| cfg.hidden)).chain([d_out]).collect();
     let mut net = Mlp::new(&sizes, &mut rng);
@@ -291,7 +292,8 @@ pub fn probe(encode_dir: &Path, out: &Path, cfg: &ProbeConfig) -> Result<ProbeRe
         inputs.push((name.to_string(), s_tr, y_tr, s_te, y_te, 2 * tr.k));
     }
     // The sanity row: the true state itself as the representation (should be near zero).
-    let (_, _, y_tr, _, y_te, _) = inputs.first().context("no encoded tables")?.clone();
+    let (_, _, y_tr, _, y_te, _) = inputs.first().context("no encoded tables")?;
+    let (y_tr, y_te) = (y_tr.clone(), y_te.clone());
     inputs.push(("true_state".into(), y_tr.clone(), y_tr, y_te.clone(), y_te, dy));
     // Each regressor runs on one thread of its own (results do not depend on scheduling).
     let results: Vec<ProbeResult> = std::thread::scope(|scope| {

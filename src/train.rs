@@ -1015,6 +1015,7 @@ pub struct TrainReport {
     pub steps: u64,
     pub phase1_steps: u64,
     pub seconds: f64,
+    /// The last validation loss (at the weights then trained).
     pub final_val: Option<f64>,
 }
 

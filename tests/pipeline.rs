@@ -263,7 +263,16 @@ fn shipped_pipelines_parse() {
     names.sort();
     assert_eq!(
         names,
-        ["ball-in-cup", "cartpole-moving", "cartpole-static", "pendulum", "pendulum-auto", "quick", "smoke"]
+        [
+            "ball-in-cup",
+            "ball-in-cup-auto",
+            "cartpole-moving",
+            "cartpole-static",
+            "pendulum",
+            "pendulum-auto",
+            "quick",
+            "smoke"
+        ]
     );
 }
 
