@@ -8,10 +8,10 @@
 
 use rand::Rng;
 
-/// Adam's constants, as in [`crate::train::Adam`].
-const B1: f32 = 0.9;
-const B2: f32 = 0.999;
-const EPS: f32 = 1e-8;
+/// Adam's constants: the encoder's ([`crate::train::Adam`]).
+const B1: f32 = crate::train::Adam::B1 as f32;
+const B2: f32 = crate::train::Adam::B2 as f32;
+const EPS: f32 = crate::train::Adam::EPS as f32;
 
 /// Layer sizes `sizes[0] -> sizes[1] -> ... -> sizes[L]`, ReLU after every layer but the last.
 /// Weights are row-major `fan_in x fan_out` (x W + b).

@@ -347,9 +347,9 @@ pub struct Adam {
 }
 
 impl Adam {
-    const B1: f64 = 0.9;
-    const B2: f64 = 0.999;
-    const EPS: f64 = 1e-8;
+    pub(crate) const B1: f64 = 0.9;
+    pub(crate) const B2: f64 = 0.999;
+    pub(crate) const EPS: f64 = 1e-8;
 
     pub fn new(params: &[(String, Var)], lr: f64) -> Result<Adam> {
         let zeros = || params.iter().map(|(_, v)| v.zeros_like()).collect::<candle_core::Result<Vec<_>>>();
