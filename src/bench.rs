@@ -69,7 +69,7 @@ fn scratch_dir(tag: usize) -> PathBuf {
 /// steps) of `size` x `size` frames, the real [`Trainer::step`] on synthetic frames.
 pub fn train_bench(size: usize, steps: usize, batch_sequences: usize, alpha: f64) -> Result<String> {
     use crate::task::Task;
-    use crate::train::{TrainConfig, Trainer, sample_batch};
+    use crate::train::{TrainConfig, Trainer, losses, sample_batch, weighted_sum};
     let mut cfg = TrainConfig::paper(Task::Pendulum);
     cfg.batch_sequences = batch_sequences;
     cfg.alpha = alpha;
@@ -92,17 +92,41 @@ pub fn train_bench(size: usize, steps: usize, batch_sequences: usize, alpha: f64
             times.push(t.elapsed().as_secs_f64()); // the first step warms up allocations
         }
     }
-    times.sort_by(f64::total_cmp);
-    let (median, best) = (times[times.len() / 2], times[0]);
+    // Where a step's time goes: the same step split into its three parts, timed apart.
+    let (alpha, active) = (trainer.alpha(), trainer.cfg.active(Task::Pendulum));
+    let mut parts = [vec![], vec![], vec![]];
+    for i in 0..steps {
+        let batch = sample_batch(&episodes, &cfg, 1, i as u64, &trainer.device)?;
+        let t0 = Instant::now();
+        let ls = losses(&trainer.enc, &batch, alpha, &active)?;
+        let total = weighted_sum(&ls, &trainer.progress.weights)?;
+        total.to_scalar::<f32>()?;
+        let t1 = Instant::now();
+        let grads = total.backward()?;
+        let t2 = Instant::now();
+        trainer.adam.step(&trainer.enc.params, &grads)?;
+        let t3 = Instant::now();
+        for (part, d) in parts.iter_mut().zip([t1 - t0, t2 - t1, t3 - t2]) {
+            part.push(d.as_secs_f64());
+        }
+    }
+    let [fwd, bwd, adam] = parts.map(|p| median(p) * 1e3);
+    let median = median(times.clone());
+    let best = times.iter().copied().fold(f64::INFINITY, f64::min);
     // The best step too: on a shared machine the median moves with the neighbours' load.
     Ok(format!(
-        "train step {size}x{size}, batch {batch_sequences}x{} = {images} images, alpha {alpha}: median {:.1} ms/step over {steps} steps, {:.0} images/s, {:.1} GFLOP/s; best {:.0} images/s\n",
+        "train step {size}x{size}, batch {batch_sequences}x{} = {images} images, alpha {alpha}: median {:.1} ms/step over {steps} steps, {:.0} images/s, {:.1} GFLOP/s; best {:.0} images/s\n  parts (medians): forward + losses {fwd:.1} ms, backward {bwd:.1} ms, Adam {adam:.1} ms\n",
         cfg.sequence_length,
         median * 1e3,
         images / median,
         flops / median / 1e9,
         images / best
     ))
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
 }
 
 fn synthetic_episodes(size: usize, steps: usize, n: usize) -> Vec<crate::episode::Episode> {

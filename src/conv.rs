@@ -1,7 +1,7 @@
-//! The encoder's convolutions on the CPU, fast, as candle custom ops in NHWC layout with their
-//! own backward: [`conv_stack`] runs the three conv layers and the first fully connected layer
-//! as one op (what the encoder uses: nothing between the layers passes through autograd, large
-//! buffers are recycled), [`conv_relu`] one layer.
+//! The encoder on the CPU, fast, as candle custom ops in NHWC layout with their own backward:
+//! [`conv_stack`] runs the whole network (three conv layers, three fully connected layers) as
+//! one op (what the encoder uses: nothing between the layers passes through autograd, large
+//! buffers are recycled), [`conv_relu`] one conv layer.
 //!
 //! Two sets of kernels compute a layer (conv k x k / stride s + bias + ReLU), [`Kernels`]:
 //! - direct AVX-512 kernels ([`direct`]) where the CPU has AVX-512 and the channels come in
@@ -534,42 +534,56 @@ impl CustomOp3 for ConvRelu {
     }
 }
 
-/// The encoder's three conv layers and its first fully connected layer (+ ReLU) as one op:
-/// `x` (N x H x W x 3, NHWC), the small parameters packed into one flat tensor (w1, b1, w2, b2,
-/// w3, b3, fc1.bias, PyTorch layouts) and fc1.weight (D x F, over the features in (C, H, W)
-/// order; on its own, so the largest parameter is not copied into the pack). Nothing between
-/// the layers passes through candle's autograd: the large activations and their gradients
-/// (candle would build each gradient as zeros + add) live in recycled buffers, and only the
-/// N x `dense` output goes back to candle.
+/// The whole encoder as one op: the conv layers, then the fully connected layers (ReLU after
+/// all but the last). `x` is N x H x W x 3 (NHWC); the parameters come packed into one flat
+/// tensor (conv w, b per layer, fc1.bias, then w, b of each later fully connected layer, PyTorch
+/// layouts) and fc1.weight (D x F, over the features in (C, H, W) order; on its own, so the
+/// largest parameter is not copied into the pack). Nothing inside passes through candle's
+/// autograd: the large activations and their gradients (candle would build each gradient as
+/// zeros + add) live in recycled buffers, and only the N x k output goes back to candle. (With
+/// fc2 and fc3 as candle ops, their autograd cost more than the three conv layers' backward
+/// at 32 x 32.)
 pub struct ConvStack {
     /// (c_in, c_out) per conv layer.
     pub layers: Vec<(usize, usize)>,
     pub kernel: usize,
     pub stride: usize,
     pub pad: usize,
-    /// Units of the fully connected layer.
-    pub dense: usize,
+    /// Units of each fully connected layer (fc1 first).
+    pub dense: Vec<usize>,
     pub kernels: Kernels,
-    /// Each conv layer's output (NHWC) and the features (NCHW); the dense output is the op's.
+    /// Each conv layer's output (NHWC), the features (NCHW) and each hidden fully connected
+    /// layer's output; the last layer's output is the op's.
     saved: std::sync::Mutex<Vec<Vec<f32>>>,
 }
 
+/// `layers`: (c_in, c_out) per conv layer; `dense`: units per fully connected layer.
 pub fn conv_stack(
     x: &Tensor,
     packed: &Tensor,
     dense_weight: &Tensor,
-    layers: &[(usize, usize)],
+    (layers, dense): (&[(usize, usize)], &[usize]),
     (kernel, stride, pad): (usize, usize, usize),
     kernels: Kernels,
 ) -> Result<Tensor> {
-    let dense = dense_weight.dim(0)?;
+    if dense.first() != Some(&dense_weight.dim(0)?) {
+        candle_core::bail!("conv_stack: fc1.weight {:?} does not match {dense:?} units", dense_weight.shape());
+    }
     let saved = std::sync::Mutex::new(Vec::new());
-    let op = ConvStack { layers: layers.to_vec(), kernel, stride, pad, dense, kernels, saved };
+    let op = ConvStack { layers: layers.to_vec(), kernel, stride, pad, dense: dense.to_vec(), kernels, saved };
     x.contiguous()?.apply_op3(&packed.contiguous()?, &dense_weight.contiguous()?, op)
 }
 
 /// Where a layer's weight and bias sit in the packed parameters.
 type Spans = (Range<usize>, Range<usize>);
+
+struct Offsets {
+    conv: Vec<Spans>,
+    fc1_bias: Range<usize>,
+    /// fc2, fc3, ...
+    dense: Vec<Spans>,
+    len: usize,
+}
 
 impl ConvStack {
     fn geometries(&self, x: &Shape) -> Result<Vec<Geometry>> {
@@ -587,21 +601,20 @@ impl ConvStack {
         Ok(out)
     }
 
-    /// Offsets of (weight, bias) of each conv layer in the packed parameters, and of the dense
-    /// layer's bias after them.
-    fn offsets(&self) -> (Vec<Spans>, Range<usize>) {
+    /// Where each parameter sits in the packed parameters: (weight, bias) of each conv layer,
+    /// fc1's bias, (weight, bias) of each later fully connected layer; and the pack's length.
+    fn offsets(&self) -> Offsets {
         let mut at = 0;
+        let mut span = |w: usize, b: usize| {
+            let w = at..at + w;
+            at = w.end + b;
+            (w.clone(), w.end..at)
+        };
         let k2 = self.kernel * self.kernel;
-        let conv = self
-            .layers
-            .iter()
-            .map(|&(cin, cout)| {
-                let w = at..at + cout * cin * k2;
-                at = w.end + cout;
-                (w.clone(), w.end..at)
-            })
-            .collect();
-        (conv, at..at + self.dense)
+        let conv = self.layers.iter().map(|&(cin, cout)| span(cout * cin * k2, cout)).collect();
+        let fc1_bias = span(0, self.dense[0]).1;
+        let dense = self.dense.windows(2).map(|d| span(d[1] * d[0], d[1])).collect();
+        Offsets { conv, fc1_bias, dense, len: at }
     }
 }
 
@@ -622,8 +635,8 @@ fn transpose_images(src: &[f32], rows: usize, cols: usize, dst: &mut [f32]) {
 /// the bits do not depend on the thread count, and few parts, so each packs its operands once.
 const DENSE_PARTS: usize = 4;
 
-/// relu(f w^T + b): `f` is N x F, `w` D x F (PyTorch layout), out N x D.
-fn dense_forward(f: &[f32], w: &[f32], b: &[f32], nf: usize, d: usize) -> Vec<f32> {
+/// f w^T + b, then ReLU if `relu`: `f` is N x F, `w` D x F (PyTorch layout), out N x D.
+fn dense_forward(f: &[f32], w: &[f32], b: &[f32], (nf, d): (usize, usize), relu: bool) -> Vec<f32> {
     let n = f.len() / nf;
     let rows = n.div_ceil(DENSE_PARTS);
     let mut y = reused(n * d); // written in full by the GEMM
@@ -631,18 +644,35 @@ fn dense_forward(f: &[f32], w: &[f32], b: &[f32], nf: usize, d: usize) -> Vec<f3
         matmul(out.len() / d, d, nf, out, false, &f[i * rows * nf..], nf, 1, w, 1, nf);
         for row in out.chunks_mut(d) {
             for (v, bias) in row.iter_mut().zip(b) {
-                *v = (*v + bias).max(0.0);
+                *v += bias;
+                if relu {
+                    *v = v.max(0.0);
+                }
             }
         }
     });
     y
 }
 
-/// Gradients of the dense layer from its input `f`, output `y` and output gradient `gr`:
-/// (input gradient N x F, weight gradient D x F, bias gradient D).
-fn dense_backward(f: &[f32], y: &[f32], gr: &[f32], w: &[f32], nf: usize, d: usize) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+/// Gradients of a fully connected layer from its input `f`, its output `relu` where it has a
+/// ReLU (to mask by), and the output gradient `gr`: (input gradient N x F, weight gradient
+/// D x F, bias gradient D).
+fn dense_backward(
+    f: &[f32],
+    relu: Option<&[f32]>,
+    gr: &[f32],
+    w: &[f32],
+    (nf, d): (usize, usize),
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     let n = f.len() / nf;
-    let dz: Vec<f32> = y.iter().zip(gr).map(|(y, g)| if *y > 0.0 { *g } else { 0.0 }).collect();
+    let masked: Vec<f32>;
+    let dz = match relu {
+        Some(y) => {
+            masked = y.iter().zip(gr).map(|(y, g)| if *y > 0.0 { *g } else { 0.0 }).collect();
+            &masked
+        }
+        None => gr,
+    };
     let mut db = vec![0f32; d];
     for row in dz.chunks(d) {
         db.iter_mut().zip(row).for_each(|(a, v)| *a += v);
@@ -655,7 +685,7 @@ fn dense_backward(f: &[f32], y: &[f32], gr: &[f32], w: &[f32], nf: usize, d: usi
         .map(|i| {
             let c = cols.min(nf - i * cols);
             let mut out = vec![0f32; d * c];
-            matmul(d, c, n, &mut out, false, &dz, 1, d, &f[i * cols..], nf, 1);
+            matmul(d, c, n, &mut out, false, dz, 1, d, &f[i * cols..], nf, 1);
             out
         })
         .collect();
@@ -870,26 +900,32 @@ impl candle_core::CustomOp3 for ConvStack {
         let last = *gs.last().unwrap();
         let nf = last.ho * last.wo * last.cout;
         let (x, p, dense_w) = (slice(sx, lx)?, slice(sp, lp)?, slice(sw, lw)?);
-        let (offs, dense_b) = self.offsets();
-        if p.len() != dense_b.end || dense_w.len() != self.dense * nf {
+        let offs = self.offsets();
+        if p.len() != offs.len || dense_w.len() != self.dense[0] * nf {
             candle_core::bail!(
-                "conv_stack: {} packed parameters and {} dense weights, expected {} and {}",
+                "conv_stack: {} packed parameters and {} fc1 weights, expected {} and {}",
                 p.len(),
                 dense_w.len(),
-                dense_b.end,
-                self.dense * nf
+                offs.len,
+                self.dense[0] * nf
             );
         }
-        let mut saved = self.conv_forward(x, &gs, p, &offs);
+        let mut saved = self.conv_forward(x, &gs, p, &offs.conv);
         let y = saved.pop().expect("at least one conv layer");
-        // The features in PyTorch's (C, H, W) order, then the dense layer.
+        // The features in PyTorch's (C, H, W) order, then the fully connected layers.
         let mut features = reused(y.len());
         transpose_images(&y, last.ho * last.wo, last.cout, &mut features);
         saved.push(y);
-        let out = dense_forward(&features, dense_w, &p[dense_b], nf, self.dense);
+        let last_fc = self.dense.len() - 1;
+        let mut h = dense_forward(&features, dense_w, &p[offs.fc1_bias.clone()], (nf, self.dense[0]), last_fc > 0);
         saved.push(features);
+        for (j, (w, b)) in offs.dense.iter().enumerate() {
+            let units = (self.dense[j], self.dense[j + 1]);
+            let next = dense_forward(&h, &p[w.clone()], &p[b.clone()], units, j + 1 < last_fc);
+            saved.push(std::mem::replace(&mut h, next));
+        }
         *self.saved.lock().unwrap() = saved;
-        Ok((CpuStorage::F32(out), Shape::from((last.n, self.dense))))
+        Ok((CpuStorage::F32(h), Shape::from((last.n, self.dense[last_fc]))))
     }
 
     fn bwd(
@@ -897,15 +933,16 @@ impl candle_core::CustomOp3 for ConvStack {
         x: &Tensor,
         packed: &Tensor,
         dense_weight: &Tensor,
-        res: &Tensor,
+        _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let gs = self.geometries(x.shape())?;
         let last = *gs.last().unwrap();
         let nf = last.ho * last.wo * last.cout;
-        let (offs, dense_b) = self.offsets();
+        let offs = self.offsets();
         let saved = self.saved.lock().unwrap();
-        if saved.len() != gs.len() + 1 {
+        let last_fc = self.dense.len() - 1;
+        if saved.len() != gs.len() + 1 + last_fc {
             candle_core::bail!("conv_stack: backward without a forward");
         }
         let mut dp = vec![0f32; packed.elem_count()];
@@ -914,20 +951,34 @@ impl candle_core::CustomOp3 for ConvStack {
             with_slice(packed, |p| {
                 with_slice(dense_weight, |dense_w| {
                     with_slice(grad, |gr| {
-                        let (df, dw, db) = with_slice(res, |out| {
-                            Ok(dense_backward(&saved[gs.len()], out, gr, dense_w, nf, self.dense))
-                        })?;
+                        // The fully connected layers from the top: layer j (fc1 is 0) reads
+                        // hidden[j] (the features for fc1) and writes hidden[j + 1] (the op's output
+                        // for the last layer, which has no ReLU).
+                        let hidden = &saved[gs.len()..];
+                        let mut g = gr.to_vec();
+                        for j in (1..=last_fc).rev() {
+                            let (w, b) = offs.dense[j - 1].clone();
+                            let relu = (j < last_fc).then(|| hidden[j + 1].as_slice());
+                            let units = (self.dense[j - 1], self.dense[j]);
+                            let (dh, dw, db) = dense_backward(&hidden[j], relu, &g, &p[w.clone()], units);
+                            dp[w].copy_from_slice(&dw);
+                            dp[b].copy_from_slice(&db);
+                            recycle(std::mem::replace(&mut g, dh));
+                        }
+                        let relu = (last_fc > 0).then(|| hidden[1].as_slice());
+                        let (df, dw, db) = dense_backward(&hidden[0], relu, &g, dense_w, (nf, self.dense[0]));
+                        recycle(g);
                         dense_dw = dw;
-                        dp[dense_b.clone()].copy_from_slice(&db);
+                        dp[offs.fc1_bias.clone()].copy_from_slice(&db);
                         // Back to NHWC for the conv layers.
                         let mut dy = reused(df.len());
                         transpose_images(&df, last.cout, last.ho * last.wo, &mut dy);
                         recycle(df);
                         #[cfg(target_arch = "x86_64")]
                         if self.direct(&gs) {
-                            let weights: Vec<&[f32]> = offs.iter().map(|(w, _)| &p[w.clone()]).collect();
+                            let weights: Vec<&[f32]> = offs.conv.iter().map(|(w, _)| &p[w.clone()]).collect();
                             let grads = stack_backward_direct(x, &saved[..gs.len()], &dy, &gs, &weights);
-                            for ((w, b), (dw, db)) in offs.iter().zip(grads) {
+                            for ((w, b), (dw, db)) in offs.conv.iter().zip(grads) {
                                 dp[w.clone()].copy_from_slice(&dw);
                                 dp[b.clone()].copy_from_slice(&db);
                             }
@@ -939,7 +990,7 @@ impl candle_core::CustomOp3 for ConvStack {
                             let input: &[f32] = if l == 0 { x } else { &saved[l - 1] };
                             let upstream = dy.as_deref().expect("conv layers above the first pass a gradient down");
                             let masks = Masks { upstream: l + 1 < gs.len(), input: l > 0 };
-                            let (w, b) = offs[l].clone();
+                            let (w, b) = offs.conv[l].clone();
                             let (dx, dw, db) = backward_layer(
                                 input,
                                 &saved[l],

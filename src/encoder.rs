@@ -98,16 +98,15 @@ impl Encoder {
     }
 
     /// `images`: N x H x W x 3 (NHWC, as frames are stored) in [0, 1]. Returns N x k position
-    /// states. On the CPU in f32 the convolutions run as [`crate::conv`]'s fused ops; otherwise
+    /// states. On the CPU in f32 the network runs as [`crate::conv`]'s fused op; otherwise
     /// (GPU, f64 gradient checks, or `reference = true`) as plain candle ops.
     pub fn forward(&self, images: &Tensor) -> Result<Tensor> {
         let fast = !self.reference && images.device().is_cpu() && images.dtype() == DType::F32;
         let mut x = images.clone();
-        let mut first_dense = 3;
         if fast {
-            // The convolutions and fc1 in one op (crate::conv), from the NHWC frames: conv
-            // weights and biases and fc1's bias packed in one flat tensor, fc1's weight apart.
-            let small = [0, 1, 2, 3, 4, 5, 7].map(|i| self.param(i).flatten_all());
+            // The whole network in one op (crate::conv), from the NHWC frames: every parameter but
+            // fc1's weight packed in one flat tensor, fc1's weight apart.
+            let small = [0, 1, 2, 3, 4, 5, 7, 8, 9, 10, 11].map(|i| self.param(i).flatten_all());
             let small = small.into_iter().collect::<candle_core::Result<Vec<_>>>()?;
             let mut layers = Vec::new();
             let mut cin = 3;
@@ -115,20 +114,19 @@ impl Encoder {
                 layers.push((cin, c));
                 cin = c;
             }
+            let dense = [HIDDEN[0], HIDDEN[1], self.shape.state_dim];
             let geometry = (KERNEL, STRIDE, PADDING);
             let packed = Tensor::cat(&small, 0)?;
-            x = crate::conv::conv_stack(&x, &packed, self.param(6), &layers, geometry, self.kernels)?;
-            first_dense = 4;
-        } else {
-            x = x.permute((0, 3, 1, 2))?.contiguous()?;
-            for layer in 0..3 {
-                let (w, b) = (self.param(2 * layer), self.param(2 * layer + 1));
-                x = x.conv2d(w, PADDING, STRIDE, 1, 1)?;
-                x = x.broadcast_add(&b.reshape((1, b.dim(0)?, 1, 1))?)?.relu()?;
-            }
-            x = x.flatten_from(1)?;
+            return Ok(crate::conv::conv_stack(&x, &packed, self.param(6), (&layers, &dense), geometry, self.kernels)?);
         }
-        for layer in first_dense..6 {
+        x = x.permute((0, 3, 1, 2))?.contiguous()?;
+        for layer in 0..3 {
+            let (w, b) = (self.param(2 * layer), self.param(2 * layer + 1));
+            x = x.conv2d(w, PADDING, STRIDE, 1, 1)?;
+            x = x.broadcast_add(&b.reshape((1, b.dim(0)?, 1, 1))?)?.relu()?;
+        }
+        x = x.flatten_from(1)?;
+        for layer in 3..6 {
             let (w, b) = (self.param(2 * layer), self.param(2 * layer + 1));
             x = x.matmul(&w.t()?)?.broadcast_add(b)?;
             if layer < 5 {

@@ -3,6 +3,7 @@
 //! bottom: config, data and mini-batches, one training step, the curriculum loop, outputs.
 
 use std::collections::{BTreeMap, HashMap};
+use std::mem::MaybeUninit;
 use std::path::Path;
 use std::time::Instant;
 
@@ -376,29 +377,56 @@ impl Adam {
     }
 
     /// The same update as the tensor ops above, in one pass over f32 slices on the CPU (the
-    /// ops above allocate and sweep each parameter-sized tensor ten times).
+    /// ops above allocate and sweep each parameter-sized tensor ten times), large parameters
+    /// in parallel chunks: every element is updated alone, so the bits do not depend on the
+    /// split. (On one thread this was ~8% of a 32 x 32 step.)
     fn fused_step(&mut self, i: usize, var: &Var, g: &Tensor, (c1, c2): (f64, f64)) -> Result<()> {
         use crate::conv::with_slice;
+        use rayon::prelude::*;
+        const CHUNK: usize = 1 << 14;
         let (b1, b2, eps, lr) = (Self::B1 as f32, Self::B2 as f32, Self::EPS as f32, self.lr as f32);
         let (c1, c2) = (c1 as f32, c2 as f32);
         let n = g.elem_count();
         let (mut m, mut v, mut p) = (Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n));
+        let update = |o: usize, (g, m0, v0, p0): (&[f32], &[f32], &[f32], &[f32]), (m, v, p): Out| {
+            for k in 0..m.len() {
+                let (g, j) = (g[o + k], o + k);
+                let mk = b1 * m0[j] + (1.0 - b1) * g;
+                let vk = b2 * v0[j] + (1.0 - b2) * g * g;
+                m[k].write(mk);
+                v[k].write(vk);
+                p[k].write(p0[j] - lr * ((mk / c1) / ((vk / c2).sqrt() + eps)));
+            }
+        };
+        type Out<'a> = (&'a mut [MaybeUninit<f32>], &'a mut [MaybeUninit<f32>], &'a mut [MaybeUninit<f32>]);
         with_slice(g, |g| {
             with_slice(&self.m[i], |m0| {
                 with_slice(&self.v[i], |v0| {
                     with_slice(var.as_tensor(), |p0| {
-                        for k in 0..n {
-                            let mk = b1 * m0[k] + (1.0 - b1) * g[k];
-                            let vk = b2 * v0[k] + (1.0 - b2) * g[k] * g[k];
-                            m.push(mk);
-                            v.push(vk);
-                            p.push(p0[k] - lr * ((mk / c1) / ((vk / c2).sqrt() + eps)));
+                        let ins = (g, m0, v0, p0);
+                        let (ms, vs, ps) = (
+                            &mut m.spare_capacity_mut()[..n],
+                            &mut v.spare_capacity_mut()[..n],
+                            &mut p.spare_capacity_mut()[..n],
+                        );
+                        if n < 2 * CHUNK {
+                            update(0, ins, (ms, vs, ps));
+                        } else {
+                            let chunks =
+                                ms.par_chunks_mut(CHUNK).zip(vs.par_chunks_mut(CHUNK)).zip(ps.par_chunks_mut(CHUNK));
+                            chunks.enumerate().for_each(|(c, ((m, v), p))| update(c * CHUNK, ins, (m, v, p)));
                         }
                         Ok(())
                     })
                 })
             })
         })?;
+        // SAFETY: `update` wrote each of the first n elements of all three (the chunks cover 0..n).
+        unsafe {
+            m.set_len(n);
+            v.set_len(n);
+            p.set_len(n);
+        }
         let (shape, device) = (var.shape().clone(), var.device().clone());
         self.m[i] = Tensor::from_vec(m, shape.clone(), &device)?;
         self.v[i] = Tensor::from_vec(v, shape.clone(), &device)?;
@@ -433,7 +461,7 @@ pub fn losses(enc: &Encoder, batch: &Batch, alpha: f64, active: &[Prior]) -> Res
     Ok(out)
 }
 
-fn weighted_sum(losses: &[(Prior, Tensor)], weights: &BTreeMap<Prior, f64>) -> Result<Tensor> {
+pub(crate) fn weighted_sum(losses: &[(Prior, Tensor)], weights: &BTreeMap<Prior, f64>) -> Result<Tensor> {
     let mut total: Option<Tensor> = None;
     for (p, l) in losses {
         let w = (l * weights.get(p).copied().unwrap_or(0.0))?;

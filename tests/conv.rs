@@ -122,7 +122,7 @@ fn encoder_grads(kernels: Option<Kernels>, n: usize, size: usize) -> Vec<Vec<f32
 
 #[test]
 fn the_fused_encoder_matches_plain_candle_on_odd_sizes_and_batch_1() {
-    // The convolutions and fc1 as one op (depth first on the direct kernels, or layer by layer
+    // The whole encoder as one op (convolutions depth first on the direct kernels, or layer by layer
     // on GEMMs) against candle's conv2d and matmul: output and all 12 parameter gradients.
     for kernels in [Kernels::Best, Kernels::Gemm] {
         for (n, size) in [(1, 17), (3, 13), (2, 20), (5, 9)] {

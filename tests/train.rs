@@ -287,3 +287,54 @@ fn settings_that_cannot_train_are_rejected() {
     assert!(err(auto, Task::BallInCup).contains("needs state_dim >= 2"));
     assert!(TrainConfig { state_dim: 1, ..base }.resolve(Task::Pendulum).validate(Task::Pendulum).is_ok());
 }
+
+#[test]
+fn fused_adam_matches_the_tensor_formula() {
+    // The CPU f32 update (one pass, large parameters in parallel chunks) against the same
+    // Adam as tensor ops (what f64 runs), over a few steps with changing gradients: one
+    // parameter large enough to be split into chunks, one small.
+    use candle_core::Var;
+    let params = |dtype: DType| -> Vec<(String, Var)> {
+        [(0, 70_001), (1, 7)]
+            .map(|(seed, n)| {
+                let t = Tensor::randn(0f32, 1.0, n, &Device::Cpu).unwrap();
+                let t = (t * (seed as f64 + 1.0)).unwrap().to_dtype(dtype).unwrap();
+                (format!("p{seed}"), Var::from_tensor(&t).unwrap())
+            })
+            .into_iter()
+            .collect()
+    };
+    let (p32, p64) = (params(DType::F32), params(DType::F64));
+    for (a, b) in p32.iter().zip(&p64) {
+        b.1.set(&a.1.as_tensor().to_dtype(DType::F64).unwrap()).unwrap();
+    }
+    let start: Vec<Vec<f32>> = p32.iter().map(|(_, v)| v.as_tensor().to_vec1().unwrap()).collect();
+    let (mut adam32, mut adam64) = (train::Adam::new(&p32, 1e-2).unwrap(), train::Adam::new(&p64, 1e-2).unwrap());
+    for step in 0..4 {
+        for (p, adam) in [(&p32, &mut adam32), (&p64, &mut adam64)] {
+            // Loss sum(p^3 / 3 + step * p): gradients p^2 + step, different every step.
+            let mut loss: Option<Tensor> = None;
+            for (_, v) in p.iter() {
+                let l = ((v.as_tensor().powf(3.0).unwrap() / 3.0).unwrap() + (v.as_tensor() * step as f64).unwrap())
+                    .unwrap()
+                    .sum_all()
+                    .unwrap();
+                loss = Some(match loss {
+                    None => l,
+                    Some(t) => (t + l).unwrap(),
+                });
+            }
+            let grads = loss.unwrap().backward().unwrap();
+            adam.step(p, &grads).unwrap();
+        }
+    }
+    for ((a, b), start) in p32.iter().zip(&p64).zip(&start) {
+        let a: Vec<f32> = a.1.as_tensor().to_vec1().unwrap();
+        let b: Vec<f64> = b.1.as_tensor().to_vec1().unwrap();
+        let worst = a.iter().zip(&b).map(|(x, y)| (*x as f64 - y).abs()).fold(0.0, f64::max);
+        assert!(worst < 1e-5, "fused f32 Adam differs from the tensor formula by {worst}");
+        // Adam moves each entry by about lr per step: the parameters did change.
+        let moved = a.iter().zip(start).map(|(x, s)| (x - s).abs()).fold(0.0, f32::max);
+        assert!(moved > 0.02, "4 Adam steps moved the parameters by only {moved}");
+    }
+}
