@@ -278,6 +278,14 @@ fn main() -> ExitCode {
     // (~25,000 faults in 30 steps, 12% of CPU time). Keep it instead.
     // SAFETY: a plain setter; any value is valid for this option.
     unsafe { mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
+    // candle runs large elementwise ops on its own barrier pool, whose thread then spins
+    // (25,000 pauses, ~1 ms) before it parks: time taken from the rayon workers that run the
+    // encoder's kernels (a 32 x 32 train step: 24-32 ms instead of 32-39 ms with it). Without
+    // it those few ops run on the calling thread.
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        // SAFETY: no other thread exists yet.
+        unsafe { std::env::set_var("CANDLE_NUM_THREADS", "1") };
+    }
     // Mesa's llvmpipe splits each frame over its own threads, which for small frames costs more
     // than it gains and fights our one-renderer-per-worker parallelism: rasterise inline.
     if std::env::var_os("LP_NUM_THREADS").is_none() {
