@@ -356,7 +356,15 @@ pub fn input_grad(g: &Geometry, dz: &[f32], wt: &[f32], dzp: &mut Vec<f32>, dx: 
         (d.rem_euclid(s) == 0).then(|| (d.div_euclid(s) + bd as isize) as usize)
     };
     let mut taps: Vec<(usize, usize)> = Vec::with_capacity(g.k * g.k);
+    // Rows iy and iy + s share their taps (one output row further down): where a row's blocks
+    // are small they run in pairs, twice the accumulators for the same weight loads (a block of
+    // 8 accumulators is bound by FMA latency). Each pixel still sums in the same order.
+    let (zrow, xrow) = (wz * g.cout, g.stride * g.w * g.cin);
     for iy in 0..g.h {
+        if (iy / g.stride) % 2 == 1 {
+            continue; // the second row of the pair above
+        }
+        let partner = iy + g.stride < g.h;
         for rx in 0..g.stride.min(g.w) {
             // Input pixels rx, rx + s, ...: consecutive output pixels for every tap.
             let count = (g.w - rx).div_ceil(g.stride);
@@ -369,60 +377,125 @@ pub fn input_grad(g: &Geometry, dz: &[f32], wt: &[f32], dzp: &mut Vec<f32>, dx: 
                 }
             }
             for (b0, size) in blocks(count, FWD_P[v - 1]) {
+                let pair = size * v <= 8;
+                let rows = if pair && partner { 2 } else { 1 };
                 let dst = (iy * g.w + rx + b0 * g.stride) * g.cin;
-                assert!(dst + (size - 1) * g.stride * g.cin + g.cin <= dx.len());
+                assert!(dst + (rows - 1) * xrow + (size - 1) * g.stride * g.cin + g.cin <= dx.len());
                 for &(_, z) in &taps {
-                    assert!(z + (b0 + size) * g.cout <= dzp.len());
+                    assert!(z + (rows - 1) * zrow + (b0 + size) * g.cout <= dzp.len());
                 }
                 // SAFETY: avx512f was detected; every tap's dz run and the dx pixels are in bounds
-                // (asserted), w^T holds k*k x c_out x c_in floats.
+                // for each of the rows (asserted), w^T holds k*k x c_out x c_in floats.
                 unsafe {
-                    let ctx = (g.cout, g.stride * g.cin, b0 * g.cout);
+                    let ctx = (g.cout, g.stride * g.cin, b0 * g.cout, (zrow, xrow));
                     let (wt, dzp, out) = (wt.as_ptr(), dzp.as_ptr(), dx.as_mut_ptr().add(dst));
                     let mask = mask.map_or(std::ptr::null(), |m| m.as_ptr().add(dst));
-                    by_width!(dx_block, v, size, FWD_P, g.cout, [32, 64, 64], &taps, ctx, wt, dzp, out, mask);
+                    if rows == 2 {
+                        by_width!(dx_pair, v, size, FWD_P, g.cout, [32, 64, 64], &taps, ctx, wt, dzp, out, mask);
+                    } else {
+                        by_width!(dx_block, v, size, FWD_P, g.cout, [32, 64, 64], &taps, ctx, wt, dzp, out, mask);
+                    }
+                }
+                if !pair && partner {
+                    // The partner row's same block, alone.
+                    let dst = dst + xrow;
+                    assert!(dst + (size - 1) * g.stride * g.cin + g.cin <= dx.len());
+                    for &(_, z) in &taps {
+                        assert!(z + zrow + (b0 + size) * g.cout <= dzp.len());
+                    }
+                    // SAFETY: as above, one row further down (asserted).
+                    unsafe {
+                        let ctx = (g.cout, g.stride * g.cin, zrow + b0 * g.cout, (zrow, xrow));
+                        let (wt, dzp, out) = (wt.as_ptr(), dzp.as_ptr(), dx.as_mut_ptr().add(dst));
+                        let mask = mask.map_or(std::ptr::null(), |m| m.as_ptr().add(dst));
+                        by_width!(dx_block, v, size, FWD_P, g.cout, [32, 64, 64], &taps, ctx, wt, dzp, out, mask);
+                    }
                 }
             }
         }
     }
 }
 
-/// B input pixels (`ps` floats apart in dx) of one row and stride residue: their gradient is
-/// the sum over `taps` (w^T offset, bordered-dz offset of the row's first pixel) and c_out of
-/// dz (broadcast) * w^T; `ctx` = (c_out, ps, offset of this block's first pixel in dz). With a
-/// non-null `mask` (the input at the same offsets as `out`), zero where it is not positive.
+/// Where a [`dx_rows`] block sits: (c_out, floats between its pixels in dx, offset of its first
+/// pixel in dz, (floats between the rows in dz, in dx)).
+type DxCtx = (usize, usize, usize, (usize, usize));
+
+/// [`dx_rows`] for one row.
 #[target_feature(enable = "avx512f")]
 unsafe fn dx_block<const V: usize, const B: usize, const PS: usize>(
     taps: &[(usize, usize)],
-    ctx: (usize, usize, usize),
+    ctx: DxCtx,
     wt: *const f32,
     dzp: *const f32,
     out: *mut f32,
     mask: *const f32,
 ) {
-    let (cout, ps, first) = ctx;
+    unsafe { dx_rows::<V, B, PS, 1>(taps, ctx, wt, dzp, out, mask) }
+}
+
+/// [`dx_rows`] for a pair of rows.
+#[target_feature(enable = "avx512f")]
+unsafe fn dx_pair<const V: usize, const B: usize, const PS: usize>(
+    taps: &[(usize, usize)],
+    ctx: DxCtx,
+    wt: *const f32,
+    dzp: *const f32,
+    out: *mut f32,
+    mask: *const f32,
+) {
+    unsafe { dx_rows::<V, B, PS, 2>(taps, ctx, wt, dzp, out, mask) }
+}
+
+/// B input pixels (`ps` floats apart in dx) of each of R rows with the same stride residue:
+/// their gradient is the sum over `taps` (w^T offset, bordered-dz offset of the first row's first
+/// pixel) and c_out of dz (broadcast) * w^T; `ctx` from [`DxCtx`]. With a non-null `mask` (the
+/// input at the same offsets as `out`), zero where it is not positive.
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn dx_rows<const V: usize, const B: usize, const PS: usize, const R: usize>(
+    taps: &[(usize, usize)],
+    ctx: DxCtx,
+    wt: *const f32,
+    dzp: *const f32,
+    out: *mut f32,
+    mask: *const f32,
+) {
+    let (cout, ps, first, (zrow, xrow)) = ctx;
     let cout = if PS == 0 { cout } else { PS };
     let cin = 16 * V;
     unsafe {
-        let mut acc = [[_mm512_setzero_ps(); V]; B];
+        let mut acc = [[[_mm512_setzero_ps(); V]; B]; R];
         for &(wo, zo) in taps {
             let w = wt.add(wo);
             let d = dzp.add(zo + first);
             for co in 0..cout {
-                tap(&mut acc, w.add(co * cin), d.add(co), cout);
+                let mut wv = [_mm512_setzero_ps(); V];
+                for (v, r) in wv.iter_mut().enumerate() {
+                    *r = _mm512_loadu_ps(w.add(co * cin + 16 * v));
+                }
+                for (r, row) in acc.iter_mut().enumerate() {
+                    for (p, a) in row.iter_mut().enumerate() {
+                        let xv = _mm512_set1_ps(*d.add(r * zrow + p * cout + co));
+                        for v in 0..V {
+                            a[v] = _mm512_fmadd_ps(xv, wv[v], a[v]);
+                        }
+                    }
+                }
             }
         }
         let zero = _mm512_setzero_ps();
-        for (p, a) in acc.iter().enumerate() {
-            for v in 0..V {
-                let at = p * ps + 16 * v;
-                let value = if mask.is_null() {
-                    a[v]
-                } else {
-                    let positive = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(_mm512_loadu_ps(mask.add(at)), zero);
-                    _mm512_maskz_mov_ps(positive, a[v])
-                };
-                _mm512_storeu_ps(out.add(at), value);
+        for (r, row) in acc.iter().enumerate() {
+            for (p, a) in row.iter().enumerate() {
+                for v in 0..V {
+                    let at = r * xrow + p * ps + 16 * v;
+                    let value = if mask.is_null() {
+                        a[v]
+                    } else {
+                        let positive = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(_mm512_loadu_ps(mask.add(at)), zero);
+                        _mm512_maskz_mov_ps(positive, a[v])
+                    };
+                    _mm512_storeu_ps(out.add(at), value);
+                }
             }
         }
     }
