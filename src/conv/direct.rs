@@ -164,88 +164,136 @@ const DW_T: [usize; 4] = [15, 10, 8, 6];
 
 /// relu(conv(x) + b) of one image, from its zero-padded input `xp` ([`pad_into`]) into `out`
 /// (its output pixels x c_out). `wm` is the weight matrix (ky, kx, c_in) x c_out.
+///
+/// 64 output channels run as two halves of 32: every block streams the layer's weights from L2
+/// (200 KB for the third layer), and a half needs half of them per FMA (the whole-width block
+/// reached 55% of the FMA peak). Where a row's blocks are small, pairs of output rows run
+/// together (more accumulators for the same weight loads). Neither changes any output's sum.
 pub fn forward(xp: &[f32], g: &Geometry, wm: &[f32], b: &[f32], out: &mut [f32]) {
-    let v = g.cout / 16;
+    let full = g.cout / 16;
+    let (v, halves) = if full == 4 { (2, 2) } else { (full, 1) };
     let (_, wp) = padded(g);
     let kc = g.k * g.cin;
     assert!(xp.len() == padded_len(g) && out.len() == g.ho * g.wo * g.cout);
     assert!(wm.len() == g.k * kc * g.cout && b.len() == g.cout);
-    let walk = Walk { rs: wp * g.cin, ps: g.stride * g.cin, kc, k: g.k };
-    for oy in 0..g.ho {
+    let walk = Walk { rs: wp * g.cin, ps: g.stride * g.cin, kc, k: g.k, ld: g.cout };
+    let step = (g.stride * walk.rs, g.wo * g.cout); // one output row further: input, output
+    let pair = g.wo.min(FWD_P[v - 1]) * v <= 8;
+    let mut oy = 0;
+    while oy < g.ho {
+        let rows = if pair && oy + 1 < g.ho { 2 } else { 1 };
         for (ox0, size) in blocks(g.wo, FWD_P[v - 1]) {
             let at = ((oy * g.stride) * wp + ox0 * g.stride) * g.cin;
             let dst = (oy * g.wo + ox0) * g.cout;
-            assert!(at + (g.k - 1) * walk.rs + (size - 1) * walk.ps + kc <= xp.len());
-            // SAFETY: avx512f was detected (`applies`); the asserts bound every access (the block's
-            // size x c_out outputs end within the image's ho x wo x c_out).
-            unsafe {
-                let (xr, out) = (xp.as_ptr().add(at), out.as_mut_ptr().add(dst));
-                by_width!(fwd_block, v, size, FWD_P, walk.ps, [6, 32, 64], xr, walk, wm.as_ptr(), b.as_ptr(), out);
+            assert!(at + (rows - 1) * step.0 + (g.k - 1) * walk.rs + (size - 1) * walk.ps + kc <= xp.len());
+            assert!(dst + (rows - 1) * step.1 + size * g.cout <= out.len());
+            for h in 0..halves {
+                let c0 = 16 * v * h;
+                // SAFETY: avx512f was detected (`applies`); the asserts bound every access of
+                // every row (the block's size x c_out outputs end within the image's outputs).
+                unsafe {
+                    let (xr, o) = (xp.as_ptr().add(at), out.as_mut_ptr().add(dst + c0));
+                    let (w, bias) = (wm.as_ptr().add(c0), b.as_ptr().add(c0));
+                    match (v, walk.ps, rows) {
+                        (1, 6, 1) => by_block!(fwd_block, 1, FWD_P[0], 6, size, xr, walk, step, w, bias, o),
+                        (2, 32, 1) => by_block!(fwd_block, 2, FWD_P[1], 32, size, xr, walk, step, w, bias, o),
+                        (2, 64, 1) => by_block!(fwd_block, 2, FWD_P[1], 64, size, xr, walk, step, w, bias, o),
+                        (2, 32, 2) => by_block!(fwd_pair, 2, FWD_P[1], 32, size, xr, walk, step, w, bias, o),
+                        (2, 64, 2) => by_block!(fwd_pair, 2, FWD_P[1], 64, size, xr, walk, step, w, bias, o),
+                        (_, _, 2) => by_width!(fwd_pair, v, size, FWD_P, 0, [0, 0, 0], xr, walk, step, w, bias, o),
+                        _ => by_width!(fwd_block, v, size, FWD_P, 0, [0, 0, 0], xr, walk, step, w, bias, o),
+                    }
+                }
             }
         }
-    }
-}
-
-/// One tap of a register block: acc[p][v] += x[p * stride] * w[16 v .. 16 v + 16] for the B
-/// pixels p and V registers v (the weights loaded once, each pixel's value broadcast).
-#[target_feature(enable = "avx512f")]
-#[inline]
-unsafe fn tap<const V: usize, const B: usize>(acc: &mut [[__m512; V]; B], w: *const f32, x: *const f32, stride: usize) {
-    unsafe {
-        let mut wv = [_mm512_setzero_ps(); V];
-        for (v, r) in wv.iter_mut().enumerate() {
-            *r = _mm512_loadu_ps(w.add(16 * v));
-        }
-        for (p, a) in acc.iter_mut().enumerate() {
-            let xv = _mm512_set1_ps(*x.add(p * stride));
-            for v in 0..V {
-                a[v] = _mm512_fmadd_ps(xv, wv[v], a[v]);
-            }
-        }
+        oy += rows;
     }
 }
 
 /// How a forward block walks the padded input (strides in floats): kernel rows `rs` apart,
-/// consecutive output pixels' inputs `ps` apart, `kc` = k x c_in contiguous taps per kernel row.
+/// consecutive output pixels' inputs `ps` apart, `kc` = k x c_in contiguous taps per kernel row;
+/// `ld` = c_out, the floats between taps in the weight matrix and between pixels in the output.
 #[derive(Clone, Copy)]
 struct Walk {
     rs: usize,
     ps: usize,
     kc: usize,
     k: usize,
+    ld: usize,
 }
 
-/// One block of B output pixels: `xr` points at the padded input under its first pixel's
-/// kernel origin; relu(sum + bias) goes to `out`, pixels c_out apart. PS, when not 0, is
-/// `walk.ps` known at compile time.
+/// [`fwd_rows`] for one row.
 #[target_feature(enable = "avx512f")]
 unsafe fn fwd_block<const V: usize, const B: usize, const PS: usize>(
     xr: *const f32,
     walk: Walk,
+    step: (usize, usize),
     wm: *const f32,
     bias: *const f32,
     out: *mut f32,
 ) {
-    let cout = 16 * V;
-    let Walk { rs, kc, k, .. } = walk;
+    unsafe { fwd_rows::<V, B, PS, 1>(xr, walk, step, wm, bias, out) }
+}
+
+/// [`fwd_rows`] for a pair of rows.
+#[target_feature(enable = "avx512f")]
+unsafe fn fwd_pair<const V: usize, const B: usize, const PS: usize>(
+    xr: *const f32,
+    walk: Walk,
+    step: (usize, usize),
+    wm: *const f32,
+    bias: *const f32,
+    out: *mut f32,
+) {
+    unsafe { fwd_rows::<V, B, PS, 2>(xr, walk, step, wm, bias, out) }
+}
+
+/// B output pixels of each of R rows, 16 V output channels: `xr` points at the padded input
+/// under the first pixel's kernel origin, `step` = (input, output) floats one output row further;
+/// acc[r][p][v] += x (broadcast) * w[tap] over the taps, then relu(sum + bias) goes to `out`.
+/// PS, when not 0, is `walk.ps` known at compile time.
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn fwd_rows<const V: usize, const B: usize, const PS: usize, const R: usize>(
+    xr: *const f32,
+    walk: Walk,
+    step: (usize, usize),
+    wm: *const f32,
+    bias: *const f32,
+    out: *mut f32,
+) {
+    let Walk { rs, kc, k, ld, .. } = walk;
     let ps = if PS == 0 { walk.ps } else { PS };
     unsafe {
         let mut bv = [_mm512_setzero_ps(); V];
         for (v, r) in bv.iter_mut().enumerate() {
             *r = _mm512_loadu_ps(bias.add(16 * v));
         }
-        let mut acc = [bv; B];
+        let mut acc = [[bv; B]; R];
         for ky in 0..k {
             let x = xr.add(ky * rs);
-            let w = wm.add(ky * kc * cout);
+            let w = wm.add(ky * kc * ld);
             for j in 0..kc {
-                tap(&mut acc, w.add(j * cout), x.add(j), ps);
+                let mut wv = [_mm512_setzero_ps(); V];
+                for (v, r) in wv.iter_mut().enumerate() {
+                    *r = _mm512_loadu_ps(w.add(j * ld + 16 * v));
+                }
+                for (r, row) in acc.iter_mut().enumerate() {
+                    for (p, a) in row.iter_mut().enumerate() {
+                        let xv = _mm512_set1_ps(*x.add(r * step.0 + j + p * ps));
+                        for v in 0..V {
+                            a[v] = _mm512_fmadd_ps(xv, wv[v], a[v]);
+                        }
+                    }
+                }
             }
         }
         let zero = _mm512_setzero_ps();
-        for (p, a) in acc.iter().enumerate() {
-            for v in 0..V {
-                _mm512_storeu_ps(out.add(p * cout + 16 * v), _mm512_max_ps(a[v], zero));
+        for (r, row) in acc.iter().enumerate() {
+            for (p, a) in row.iter().enumerate() {
+                for v in 0..V {
+                    _mm512_storeu_ps(out.add(r * step.1 + p * ld + 16 * v), _mm512_max_ps(a[v], zero));
+                }
             }
         }
     }
