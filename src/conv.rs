@@ -822,12 +822,18 @@ fn stack_backward_direct(
             acc
         })
         .collect();
+    // The groups' sums, in group order for every element (in parallel chunks: on one thread
+    // this was ~2% of a 32 x 32 step).
     gs.iter()
         .enumerate()
         .map(|(l, g)| {
             let (mut dwm, mut db) = (vec![0f32; g.kdim() * g.cout], vec![0f32; g.cout]);
+            dwm.par_chunks_mut(1 << 13).enumerate().for_each(|(c, out)| {
+                for part in &partials {
+                    out.iter_mut().zip(&part[l].0[c << 13..]).for_each(|(a, b)| *a += b);
+                }
+            });
             for part in &partials {
-                dwm.iter_mut().zip(&part[l].0).for_each(|(a, b)| *a += b);
                 db.iter_mut().zip(&part[l].1).for_each(|(a, b)| *a += b);
             }
             (pytorch_weights(&dwm, g), db)
