@@ -94,22 +94,26 @@ pub fn train_bench(size: usize, steps: usize, batch_sequences: usize, alpha: f64
     }
     // Where a step's time goes: the same step split into its three parts, timed apart.
     let (alpha, active) = (trainer.alpha(), trainer.cfg.active(Task::Pendulum));
-    let mut parts = [vec![], vec![], vec![]];
-    for i in 0..steps {
-        let batch = sample_batch(&episodes, &cfg, 1, i as u64, &trainer.device)?;
-        let t0 = Instant::now();
-        let ls = losses(&trainer.enc, &batch, alpha, &active)?;
-        let total = weighted_sum(&ls, &trainer.progress.weights)?;
-        total.to_scalar::<f32>()?;
-        let t1 = Instant::now();
-        let grads = total.backward()?;
-        let t2 = Instant::now();
-        trainer.adam.step(&trainer.enc.params, &grads)?;
-        let t3 = Instant::now();
-        for (part, d) in parts.iter_mut().zip([t1 - t0, t2 - t1, t3 - t2]) {
-            part.push(d.as_secs_f64());
+    // (On a rayon worker, as `Trainer::step` runs.)
+    let parts = rayon::scope(|_| -> Result<[Vec<f64>; 3]> {
+        let mut parts = [vec![], vec![], vec![]];
+        for i in 0..steps {
+            let batch = sample_batch(&episodes, &cfg, 1, i as u64, &trainer.device)?;
+            let t0 = Instant::now();
+            let ls = losses(&trainer.enc, &batch, alpha, &active)?;
+            let total = weighted_sum(&ls, &trainer.progress.weights)?;
+            total.to_scalar::<f32>()?;
+            let t1 = Instant::now();
+            let grads = total.backward()?;
+            let t2 = Instant::now();
+            trainer.adam.step(&trainer.enc.params, &grads)?;
+            let t3 = Instant::now();
+            for (part, d) in parts.iter_mut().zip([t1 - t0, t2 - t1, t3 - t2]) {
+                part.push(d.as_secs_f64());
+            }
         }
-    }
+        Ok(parts)
+    })?;
     let [fwd, bwd, adam] = parts.map(|p| median(p) * 1e3);
     let median = median(times.clone());
     let best = times.iter().copied().fold(f64::INFINITY, f64::min);

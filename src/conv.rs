@@ -635,12 +635,20 @@ fn transpose_images(src: &[f32], rows: usize, cols: usize, dst: &mut [f32]) {
 /// the bits do not depend on the thread count, and few parts, so each packs its operands once.
 const DENSE_PARTS: usize = 4;
 
+/// The smallest rayon split for a GEMM of `macs` multiply-adds: below ~8M (fc2 and fc3 at the
+/// paper's batch: tens of microseconds) the parts run one after the other on the calling
+/// thread, as handing them to the other worker costs about as much as it saves. The parts and
+/// their order are the same either way.
+fn min_len(macs: usize) -> usize {
+    if macs < 1 << 23 { usize::MAX } else { 1 }
+}
+
 /// f w^T + b, then ReLU if `relu`: `f` is N x F, `w` D x F (PyTorch layout), out N x D.
 fn dense_forward(f: &[f32], w: &[f32], b: &[f32], (nf, d): (usize, usize), relu: bool) -> Vec<f32> {
     let n = f.len() / nf;
     let rows = n.div_ceil(DENSE_PARTS);
     let mut y = reused(n * d); // written in full by the GEMM
-    y.par_chunks_mut(rows * d).enumerate().for_each(|(i, out)| {
+    y.par_chunks_mut(rows * d).with_min_len(min_len(n * nf * d)).enumerate().for_each(|(i, out)| {
         matmul(out.len() / d, d, nf, out, false, &f[i * rows * nf..], nf, 1, w, 1, nf);
         for row in out.chunks_mut(d) {
             for (v, bias) in row.iter_mut().zip(b) {
@@ -682,6 +690,7 @@ fn dense_backward(
     let cols = nf.div_ceil(DENSE_PARTS);
     let parts: Vec<Vec<f32>> = (0..nf.div_ceil(cols))
         .into_par_iter()
+        .with_min_len(min_len(n * nf * d))
         .map(|i| {
             let c = cols.min(nf - i * cols);
             let mut out = vec![0f32; d * c];
@@ -699,7 +708,7 @@ fn dense_backward(
     // df (N x F) = dz w, in row parts.
     let rows = n.div_ceil(DENSE_PARTS);
     let mut df = reused(n * nf);
-    df.par_chunks_mut(rows * nf).enumerate().for_each(|(i, out)| {
+    df.par_chunks_mut(rows * nf).with_min_len(min_len(n * nf * d)).enumerate().for_each(|(i, out)| {
         matmul(out.len() / nf, nf, d, out, false, &dz[i * rows * d..], d, 1, w, nf, 1);
     });
     (df, dw, db)

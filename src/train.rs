@@ -636,7 +636,14 @@ impl Trainer {
     }
 
     /// One step: losses, optional per-prior gradient norms, backward of the weighted sum, Adam.
+    /// It runs on a rayon worker: the kernels' parallel loops then split work with the other
+    /// workers directly, where from an outside thread each loop is queued to the pool and the
+    /// caller sleeps until it is done (~20 loops a step; at 32 x 32 the wake-ups showed).
     pub fn step(&mut self, batch: &Batch, measure: bool) -> Result<LogRow> {
+        rayon::scope(|_| self.step_here(batch, measure))
+    }
+
+    fn step_here(&mut self, batch: &Batch, measure: bool) -> Result<LogRow> {
         let alpha = self.alpha();
         let active = self.cfg.active(self.task);
         let ls = losses(&self.enc, batch, alpha, &active)?;
@@ -718,6 +725,10 @@ impl Trainer {
     /// slowness was calibrated down to ~0.01 the states spread, that loss rose, and every phase
     /// stopped at its earliest step.)
     pub fn validation_loss(&self, data: &TrainData) -> Result<f64> {
+        rayon::scope(|_| self.validation_loss_here(data)) // on a worker, as `step`
+    }
+
+    fn validation_loss_here(&self, data: &TrainData) -> Result<f64> {
         let episodes = if data.validation.is_empty() { &data.train } else { &data.validation };
         let reference = &self.progress.weights;
         let mut sum = 0.0;
