@@ -6,6 +6,8 @@ every run's median images/s, then per size the median over rounds of each, and p
 the faster PyTorch layout (median of the per-round ratios, and its range).
 
     python3 bench/compare.py --torch-python /path/to/venv/bin/python --rounds 7 --sizes 32 64
+
+`--baseline PATH` adds another pve build (say, of an earlier commit) to every round.
 """
 import argparse
 import re
@@ -29,6 +31,7 @@ def main():
     ap.add_argument("--rounds", type=int, default=7)
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--sizes", type=int, nargs="+", default=[32, 64])
+    ap.add_argument("--baseline", help="another pve binary to time in every round")
     args = ap.parse_args()
     runs = {}
     for r in range(args.rounds):
@@ -40,6 +43,8 @@ def main():
                 "torch NCHW": images_per_s(torch),
                 "torch channels_last": images_per_s([*torch, "--channels-last"]),
             }
+            if args.baseline:
+                row["pve baseline"] = images_per_s([args.baseline, "bench", "train", *steps])
             runs.setdefault(size, []).append(row)
             print(f"round {r + 1} size {size}: " + ", ".join(f"{k} {v:.0f}" for k, v in row.items()), flush=True)
     for size, rows in runs.items():
