@@ -124,35 +124,35 @@ fn blocks(len: usize, p: usize) -> impl Iterator<Item = (usize, usize)> {
     })
 }
 
-/// Calls `$f::<V, B, S>` for the runtime block size `$b`: the main block `$p` or a tail of
-/// 8, 4, 2 or 1 (what [`blocks`] hands out).
+/// Calls `$f::<V, B, S>` (or `$f::<V, B, S, R>` for `$f[R]`) for the runtime block size `$b`:
+/// the main block `$p` or a tail of 8, 4, 2 or 1 (what [`blocks`] hands out).
 macro_rules! by_block {
-    ($f:ident, $v:literal, $p:expr, $s:expr, $b:expr, $($arg:expr),*) => {
+    ($f:ident $([$r:literal])?, $v:literal, $p:expr, $s:expr, $b:expr, $($arg:expr),*) => {
         match $b {
-            b if b == $p => $f::<$v, { $p }, $s>($($arg),*),
-            8 if $p > 8 => $f::<$v, 8, $s>($($arg),*),
-            4 => $f::<$v, 4, $s>($($arg),*),
-            2 => $f::<$v, 2, $s>($($arg),*),
-            1 => $f::<$v, 1, $s>($($arg),*),
+            b if b == $p => $f::<$v, { $p }, $s $(, $r)?>($($arg),*),
+            8 if $p > 8 => $f::<$v, 8, $s $(, $r)?>($($arg),*),
+            4 => $f::<$v, 4, $s $(, $r)?>($($arg),*),
+            2 => $f::<$v, 2, $s $(, $r)?>($($arg),*),
+            1 => $f::<$v, 1, $s $(, $r)?>($($arg),*),
             b => unreachable!("no kernel for a block of {b}"),
         }
     };
 }
 
-/// Calls `$f::<V, B, S>` for V = `$v` registers of 16 channels (1..=4), B from `$b` with the
-/// main block `$table[V - 1]`, and S the stride (floats) between the pixels whose values are
-/// broadcast: a constant when it is the one listed for that V (the network's layers: addresses
-/// become constant offsets), else 0 (read at run time).
+/// Calls `$f::<V, B, S>` (as [`by_block`]) for V = `$v` registers of 16 channels (1..=4), B
+/// from `$b` with the main block `$table[V - 1]`, and S the stride (floats) between the pixels
+/// whose values are broadcast: a constant when it is the one listed for that V (the network's
+/// layers: addresses become constant offsets), else 0 (read at run time).
 macro_rules! by_width {
-    ($f:ident, $v:expr, $b:expr, $table:ident, $stride:expr, [$s1:literal, $s2:literal, $s4:literal], $($arg:expr),*) => {
+    ($f:ident $([$r:literal])?, $v:expr, $b:expr, $table:ident, $stride:expr, [$s1:literal, $s2:literal, $s4:literal], $($arg:expr),*) => {
         match ($v, $stride) {
-            (1, $s1) => by_block!($f, 1, $table[0], $s1, $b, $($arg),*),
-            (1, _) => by_block!($f, 1, $table[0], 0, $b, $($arg),*),
-            (2, $s2) => by_block!($f, 2, $table[1], $s2, $b, $($arg),*),
-            (2, _) => by_block!($f, 2, $table[1], 0, $b, $($arg),*),
-            (3, _) => by_block!($f, 3, $table[2], 0, $b, $($arg),*),
-            (_, $s4) => by_block!($f, 4, $table[3], $s4, $b, $($arg),*),
-            _ => by_block!($f, 4, $table[3], 0, $b, $($arg),*),
+            (1, $s1) => by_block!($f $([$r])?, 1, $table[0], $s1, $b, $($arg),*),
+            (1, _) => by_block!($f $([$r])?, 1, $table[0], 0, $b, $($arg),*),
+            (2, $s2) => by_block!($f $([$r])?, 2, $table[1], $s2, $b, $($arg),*),
+            (2, _) => by_block!($f $([$r])?, 2, $table[1], 0, $b, $($arg),*),
+            (3, _) => by_block!($f $([$r])?, 3, $table[2], 0, $b, $($arg),*),
+            (_, $s4) => by_block!($f $([$r])?, 4, $table[3], $s4, $b, $($arg),*),
+            _ => by_block!($f $([$r])?, 4, $table[3], 0, $b, $($arg),*),
         }
     };
 }
@@ -195,13 +195,13 @@ pub fn forward(xp: &[f32], g: &Geometry, wm: &[f32], b: &[f32], out: &mut [f32])
                     let (xr, o) = (xp.as_ptr().add(at), out.as_mut_ptr().add(dst + c0));
                     let (w, bias) = (wm.as_ptr().add(c0), b.as_ptr().add(c0));
                     match (v, walk.ps, rows) {
-                        (1, 6, 1) => by_block!(fwd_block, 1, FWD_P[0], 6, size, xr, walk, step, w, bias, o),
-                        (2, 32, 1) => by_block!(fwd_block, 2, FWD_P[1], 32, size, xr, walk, step, w, bias, o),
-                        (2, 64, 1) => by_block!(fwd_block, 2, FWD_P[1], 64, size, xr, walk, step, w, bias, o),
-                        (2, 32, 2) => by_block!(fwd_pair, 2, FWD_P[1], 32, size, xr, walk, step, w, bias, o),
-                        (2, 64, 2) => by_block!(fwd_pair, 2, FWD_P[1], 64, size, xr, walk, step, w, bias, o),
-                        (_, _, 2) => by_width!(fwd_pair, v, size, FWD_P, 0, [0, 0, 0], xr, walk, step, w, bias, o),
-                        _ => by_width!(fwd_block, v, size, FWD_P, 0, [0, 0, 0], xr, walk, step, w, bias, o),
+                        (1, 6, 1) => by_block!(fwd_rows[1], 1, FWD_P[0], 6, size, xr, walk, step, w, bias, o),
+                        (2, 32, 1) => by_block!(fwd_rows[1], 2, FWD_P[1], 32, size, xr, walk, step, w, bias, o),
+                        (2, 64, 1) => by_block!(fwd_rows[1], 2, FWD_P[1], 64, size, xr, walk, step, w, bias, o),
+                        (2, 32, 2) => by_block!(fwd_rows[2], 2, FWD_P[1], 32, size, xr, walk, step, w, bias, o),
+                        (2, 64, 2) => by_block!(fwd_rows[2], 2, FWD_P[1], 64, size, xr, walk, step, w, bias, o),
+                        (_, _, 2) => by_width!(fwd_rows[2], v, size, FWD_P, 0, [0, 0, 0], xr, walk, step, w, bias, o),
+                        _ => by_width!(fwd_rows[1], v, size, FWD_P, 0, [0, 0, 0], xr, walk, step, w, bias, o),
                     }
                 }
             }
@@ -220,32 +220,6 @@ struct Walk {
     kc: usize,
     k: usize,
     ld: usize,
-}
-
-/// [`fwd_rows`] for one row.
-#[target_feature(enable = "avx512f")]
-unsafe fn fwd_block<const V: usize, const B: usize, const PS: usize>(
-    xr: *const f32,
-    walk: Walk,
-    step: (usize, usize),
-    wm: *const f32,
-    bias: *const f32,
-    out: *mut f32,
-) {
-    unsafe { fwd_rows::<V, B, PS, 1>(xr, walk, step, wm, bias, out) }
-}
-
-/// [`fwd_rows`] for a pair of rows.
-#[target_feature(enable = "avx512f")]
-unsafe fn fwd_pair<const V: usize, const B: usize, const PS: usize>(
-    xr: *const f32,
-    walk: Walk,
-    step: (usize, usize),
-    wm: *const f32,
-    bias: *const f32,
-    out: *mut f32,
-) {
-    unsafe { fwd_rows::<V, B, PS, 2>(xr, walk, step, wm, bias, out) }
 }
 
 /// B output pixels of each of R rows, 16 V output channels: `xr` points at the padded input
@@ -439,9 +413,9 @@ pub fn input_grad(g: &Geometry, dz: &[f32], wt: &[f32], dzp: &mut Vec<f32>, dx: 
                     let (wt, dzp, out) = (wt.as_ptr(), dzp.as_ptr(), dx.as_mut_ptr().add(dst));
                     let mask = mask.map_or(std::ptr::null(), |m| m.as_ptr().add(dst));
                     if rows == 2 {
-                        by_width!(dx_pair, v, size, FWD_P, g.cout, [32, 64, 64], &taps, ctx, wt, dzp, out, mask);
+                        by_width!(dx_rows[2], v, size, FWD_P, g.cout, [32, 64, 64], &taps, ctx, wt, dzp, out, mask);
                     } else {
-                        by_width!(dx_block, v, size, FWD_P, g.cout, [32, 64, 64], &taps, ctx, wt, dzp, out, mask);
+                        by_width!(dx_rows[1], v, size, FWD_P, g.cout, [32, 64, 64], &taps, ctx, wt, dzp, out, mask);
                     }
                 }
                 if !pair && partner {
@@ -456,7 +430,7 @@ pub fn input_grad(g: &Geometry, dz: &[f32], wt: &[f32], dzp: &mut Vec<f32>, dx: 
                         let ctx = (g.cout, g.stride * g.cin, zrow + b0 * g.cout, (zrow, xrow));
                         let (wt, dzp, out) = (wt.as_ptr(), dzp.as_ptr(), dx.as_mut_ptr().add(dst));
                         let mask = mask.map_or(std::ptr::null(), |m| m.as_ptr().add(dst));
-                        by_width!(dx_block, v, size, FWD_P, g.cout, [32, 64, 64], &taps, ctx, wt, dzp, out, mask);
+                        by_width!(dx_rows[1], v, size, FWD_P, g.cout, [32, 64, 64], &taps, ctx, wt, dzp, out, mask);
                     }
                 }
             }
@@ -467,32 +441,6 @@ pub fn input_grad(g: &Geometry, dz: &[f32], wt: &[f32], dzp: &mut Vec<f32>, dx: 
 /// Where a [`dx_rows`] block sits: (c_out, floats between its pixels in dx, offset of its first
 /// pixel in dz, (floats between the rows in dz, in dx)).
 type DxCtx = (usize, usize, usize, (usize, usize));
-
-/// [`dx_rows`] for one row.
-#[target_feature(enable = "avx512f")]
-unsafe fn dx_block<const V: usize, const B: usize, const PS: usize>(
-    taps: &[(usize, usize)],
-    ctx: DxCtx,
-    wt: *const f32,
-    dzp: *const f32,
-    out: *mut f32,
-    mask: *const f32,
-) {
-    unsafe { dx_rows::<V, B, PS, 1>(taps, ctx, wt, dzp, out, mask) }
-}
-
-/// [`dx_rows`] for a pair of rows.
-#[target_feature(enable = "avx512f")]
-unsafe fn dx_pair<const V: usize, const B: usize, const PS: usize>(
-    taps: &[(usize, usize)],
-    ctx: DxCtx,
-    wt: *const f32,
-    dzp: *const f32,
-    out: *mut f32,
-    mask: *const f32,
-) {
-    unsafe { dx_rows::<V, B, PS, 2>(taps, ctx, wt, dzp, out, mask) }
-}
 
 /// B input pixels (`ps` floats apart in dx) of each of R rows with the same stride residue:
 /// their gradient is the sum over `taps` (w^T offset, bordered-dz offset of the first row's first
