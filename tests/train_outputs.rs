@@ -278,3 +278,22 @@ fn bad_training_input_is_a_clear_error() {
     let e = t.run(&data24, |_| {}, |_| Ok(())).unwrap_err().to_string();
     assert!(e.contains("dataset images are 24 px, the model expects 16 px"), "{e}");
 }
+
+#[test]
+fn bench_train_reports_throughput_and_where_the_time_goes() {
+    // The kept benchmark at a tiny size: one line of throughput, one of the step's parts.
+    let out =
+        Command::new(BIN).args(["bench", "train", "--size", "16", "--steps", "2", "--batch", "2"]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8_lossy(&out.stdout);
+    let number = |after: &str, unit: &str| -> f64 {
+        let rest = &text[text.find(after).unwrap_or_else(|| panic!("no '{after}' in:\n{text}")) + after.len()..];
+        rest[..rest.find(unit).unwrap()].trim().parse().unwrap_or_else(|e| panic!("{after}: {e} in:\n{text}"))
+    };
+    assert!(text.contains("train step 16x16, batch 2x10 = 20 images"), "{text}");
+    assert!(number("ms/step over 2 steps, ", "images/s") > 0.0, "{text}");
+    // Printed to 0.1 ms: Adam's update of this tiny network may round to 0.0.
+    for (part, least) in [("forward + losses ", 0.1), ("backward ", 0.1), ("Adam ", 0.0)] {
+        assert!(number(part, " ms") >= least, "{part} in:\n{text}");
+    }
+}
