@@ -292,8 +292,9 @@ fn bench_train_reports_throughput_and_where_the_time_goes() {
     };
     assert!(text.contains("train step 16x16, batch 2x10 = 20 images"), "{text}");
     assert!(number("ms/step over 2 steps, ", "images/s") > 0.0, "{text}");
-    // Printed to 0.1 ms: Adam's update of this tiny network may round to 0.0.
-    for (part, least) in [("forward + losses ", 0.1), ("backward ", 0.1), ("Adam ", 0.0)] {
-        assert!(number(part, " ms") >= least, "{part} in:\n{text}");
+    // Printed to 0.1 ms, so a fast machine may show 0.0 for this tiny network: the parts only
+    // have to be there and parse (no test depends on timing).
+    for part in ["forward + losses ", "backward ", "Adam "] {
+        assert!(number(part, " ms") >= 0.0, "{part} in:\n{text}");
     }
 }
