@@ -557,7 +557,8 @@ pub struct ConvStack {
     saved: std::sync::Mutex<Vec<Vec<f32>>>,
 }
 
-/// `layers`: (c_in, c_out) per conv layer; `dense`: units per fully connected layer.
+/// `layers`: (c_in, c_out) per conv layer; `dense`: units per fully connected layer (a ReLU
+/// after each but the last, so with a single one fc1 is linear).
 pub fn conv_stack(
     x: &Tensor,
     packed: &Tensor,
@@ -967,8 +968,8 @@ impl candle_core::CustomOp3 for ConvStack {
                 with_slice(dense_weight, |dense_w| {
                     with_slice(grad, |gr| {
                         // The fully connected layers from the top: layer j (fc1 is 0) reads
-                        // hidden[j] (the features for fc1) and writes hidden[j + 1] (the op's output
-                        // for the last layer, which has no ReLU).
+                        // hidden[j] (the features for fc1); its output, the mask of its ReLU, is
+                        // hidden[j + 1], but for the last layer (no ReLU, the op's output).
                         let hidden = &saved[gs.len()..];
                         let mut g = gr.to_vec();
                         for j in (1..=last_fc).rev() {

@@ -95,7 +95,9 @@ fn results_do_not_depend_on_the_thread_count() {
         let in_pool = |threads: usize| {
             let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
             let layer = pool.install(|| run(Some(kernels), (37, 16, 16, 16, 32), 2, 2));
-            let stack = pool.install(|| encoder_grads(Some(kernels), 37, 20));
+            // 20 px reaches the paired-row kernels; 48 px gives fc1 enough work to split its
+            // GEMM across the workers.
+            let stack = pool.install(|| [encoder_grads(Some(kernels), 37, 20), encoder_grads(Some(kernels), 37, 48)]);
             (layer, stack)
         };
         let (one, three) = (in_pool(1), in_pool(3));

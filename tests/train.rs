@@ -304,14 +304,20 @@ fn fused_adam_matches_the_tensor_formula() {
             .into_iter()
             .collect()
     };
-    let (p32, p64) = (params(DType::F32), params(DType::F64));
-    for (a, b) in p32.iter().zip(&p64) {
+    let (p32, p64, p32_alone) = (params(DType::F32), params(DType::F64), params(DType::F32));
+    for ((a, b), c) in p32.iter().zip(&p64).zip(&p32_alone) {
         b.1.set(&a.1.as_tensor().to_dtype(DType::F64).unwrap()).unwrap();
+        c.1.set(a.1.as_tensor()).unwrap();
     }
     let start: Vec<Vec<f32>> = p32.iter().map(|(_, v)| v.as_tensor().to_vec1().unwrap()).collect();
     let (mut adam32, mut adam64) = (train::Adam::new(&p32, 1e-2).unwrap(), train::Adam::new(&p64, 1e-2).unwrap());
+    // The same f32 run again on one thread: the chunks must not change a bit.
+    let mut adam_alone = train::Adam::new(&p32_alone, 1e-2).unwrap();
+    let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
     for step in 0..4 {
-        for (p, adam) in [(&p32, &mut adam32), (&p64, &mut adam64)] {
+        for (p, adam, pool) in
+            [(&p32, &mut adam32, None), (&p64, &mut adam64, None), (&p32_alone, &mut adam_alone, Some(&one))]
+        {
             // Loss sum(p^3 / 3 + step * p): gradients p^2 + step, different every step.
             let mut loss: Option<Tensor> = None;
             for (_, v) in p.iter() {
@@ -325,8 +331,15 @@ fn fused_adam_matches_the_tensor_formula() {
                 });
             }
             let grads = loss.unwrap().backward().unwrap();
-            adam.step(p, &grads).unwrap();
+            match pool {
+                Some(pool) => pool.install(|| adam.step(p, &grads)).unwrap(),
+                None => adam.step(p, &grads).unwrap(),
+            }
         }
+    }
+    for (a, c) in p32.iter().zip(&p32_alone) {
+        let (a, c): (Vec<f32>, Vec<f32>) = (a.1.as_tensor().to_vec1().unwrap(), c.1.as_tensor().to_vec1().unwrap());
+        assert_eq!(a, c, "fused Adam on 1 thread and on the default pool must give the same bits");
     }
     for ((a, b), start) in p32.iter().zip(&p64).zip(&start) {
         let a: Vec<f32> = a.1.as_tensor().to_vec1().unwrap();

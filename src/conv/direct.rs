@@ -5,13 +5,16 @@
 //! path spends a third of its time on those copies and on the skinny shapes of the first layer
 //! (3 input channels, 16 output channels).
 //!
-//! - forward: per block of P output pixels of one row, acc[P][V] += x (broadcast) * w[tap]
-//!   over the taps (ky, kx, c_in); bias and ReLU on the way out;
+//! - forward: per block of P output pixels of one row (or of two rows, where rows are short),
+//!   acc[P][V] += x (broadcast) * w[tap] over the taps (ky, kx, c_in); bias and ReLU on the way
+//!   out; 64 output channels run as two halves of 32 (V = 2), so each FMA needs half the
+//!   weights streamed from L2;
 //! - weight gradient: per block of T taps of one kernel row, acc[T][V] += x * dz over the
 //!   output pixels (dz = ReLU-masked output gradient);
 //! - input gradient: gathered per input pixel (each written once, no scatter): for a stride s
 //!   only the taps with (i + pad - kx) divisible by s reach it, and all pixels of a row with the
-//!   same residue share them; acc[P][V] += dz (broadcast) * w^T[tap][c_out] over those taps.
+//!   same residue share them (so do rows iy and iy + s, which run as a pair where blocks are
+//!   small); acc[P][V] += dz (broadcast) * w^T[tap][c_out] over those taps.
 //!
 //! The input is copied into a zero-padded image first and dz into a zero-bordered one, so the
 //! inner loops need no bounds checks. Every sum runs in a fixed order (taps, then pixels, then
