@@ -580,8 +580,7 @@ type Spans = (Range<usize>, Range<usize>);
 
 struct Offsets {
     conv: Vec<Spans>,
-    fc1_bias: Range<usize>,
-    /// fc2, fc3, ...
+    /// fc1, fc2, ...; fc1's weight span is empty (its weight comes apart).
     dense: Vec<Spans>,
     len: usize,
 }
@@ -603,7 +602,7 @@ impl ConvStack {
     }
 
     /// Where each parameter sits in the packed parameters: (weight, bias) of each conv layer,
-    /// fc1's bias, (weight, bias) of each later fully connected layer; and the pack's length.
+    /// then of each fully connected layer (fc1's weight span empty); and the pack's length.
     fn offsets(&self) -> Offsets {
         let mut at = 0;
         let mut span = |w: usize, b: usize| {
@@ -613,9 +612,9 @@ impl ConvStack {
         };
         let k2 = self.kernel * self.kernel;
         let conv = self.layers.iter().map(|&(cin, cout)| span(cout * cin * k2, cout)).collect();
-        let fc1_bias = span(0, self.dense[0]).1;
-        let dense = self.dense.windows(2).map(|d| span(d[1] * d[0], d[1])).collect();
-        Offsets { conv, fc1_bias, dense, len: at }
+        let fc1 = span(0, self.dense[0]);
+        let dense = std::iter::once(fc1).chain(self.dense.windows(2).map(|d| span(d[1] * d[0], d[1]))).collect();
+        Offsets { conv, dense, len: at }
     }
 }
 
@@ -933,11 +932,11 @@ impl candle_core::CustomOp3 for ConvStack {
         transpose_images(&y, last.ho * last.wo, last.cout, &mut features);
         saved.push(y);
         let last_fc = self.dense.len() - 1;
-        let mut h = dense_forward(&features, dense_w, &p[offs.fc1_bias.clone()], (nf, self.dense[0]), last_fc > 0);
-        saved.push(features);
+        let mut h = features;
         for (j, (w, b)) in offs.dense.iter().enumerate() {
-            let units = (self.dense[j], self.dense[j + 1]);
-            let next = dense_forward(&h, &p[w.clone()], &p[b.clone()], units, j + 1 < last_fc);
+            let w = if j == 0 { dense_w } else { &p[w.clone()] };
+            let units = (if j == 0 { nf } else { self.dense[j - 1] }, self.dense[j]);
+            let next = dense_forward(&h, w, &p[b.clone()], units, j < last_fc);
             saved.push(std::mem::replace(&mut h, next));
         }
         *self.saved.lock().unwrap() = saved;
@@ -972,20 +971,20 @@ impl candle_core::CustomOp3 for ConvStack {
                         // hidden[j + 1], but for the last layer (no ReLU, the op's output).
                         let hidden = &saved[gs.len()..];
                         let mut g = gr.to_vec();
-                        for j in (1..=last_fc).rev() {
-                            let (w, b) = offs.dense[j - 1].clone();
+                        for j in (0..=last_fc).rev() {
+                            let (w, b) = offs.dense[j].clone();
+                            let weight = if j == 0 { dense_w } else { &p[w.clone()] };
                             let relu = (j < last_fc).then(|| hidden[j + 1].as_slice());
-                            let units = (self.dense[j - 1], self.dense[j]);
-                            let (dh, dw, db) = dense_backward(&hidden[j], relu, &g, &p[w.clone()], units);
-                            dp[w].copy_from_slice(&dw);
+                            let units = (if j == 0 { nf } else { self.dense[j - 1] }, self.dense[j]);
+                            let (dh, dw, db) = dense_backward(&hidden[j], relu, &g, weight, units);
+                            match j {
+                                0 => dense_dw = dw,
+                                _ => dp[w].copy_from_slice(&dw),
+                            }
                             dp[b].copy_from_slice(&db);
                             recycle(std::mem::replace(&mut g, dh));
                         }
-                        let relu = (last_fc > 0).then(|| hidden[1].as_slice());
-                        let (df, dw, db) = dense_backward(&hidden[0], relu, &g, dense_w, (nf, self.dense[0]));
-                        recycle(g);
-                        dense_dw = dw;
-                        dp[offs.fc1_bias.clone()].copy_from_slice(&db);
+                        let df = g; // the features' gradient
                         // Back to NHWC for the conv layers.
                         let mut dy = reused(df.len());
                         transpose_images(&df, last.cout, last.ho * last.wo, &mut dy);

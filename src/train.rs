@@ -388,14 +388,16 @@ impl Adam {
         let (c1, c2) = (c1 as f32, c2 as f32);
         let n = g.elem_count();
         let (mut m, mut v, mut p) = (Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n));
+        // Elements o.. of the inputs into the output chunks (zipped: no index checks).
         let update = |o: usize, (g, m0, v0, p0): (&[f32], &[f32], &[f32], &[f32]), (m, v, p): Out| {
-            for k in 0..m.len() {
-                let (g, j) = (g[o + k], o + k);
-                let mk = b1 * m0[j] + (1.0 - b1) * g;
-                let vk = b2 * v0[j] + (1.0 - b2) * g * g;
-                m[k].write(mk);
-                v[k].write(vk);
-                p[k].write(p0[j] - lr * ((mk / c1) / ((vk / c2).sqrt() + eps)));
+            let ins = g[o..].iter().zip(&m0[o..]).zip(&v0[o..]).zip(&p0[o..]);
+            let outs = m.iter_mut().zip(v.iter_mut()).zip(p.iter_mut());
+            for ((((g, m0), v0), p0), ((m, v), p)) in ins.zip(outs) {
+                let mk = b1 * m0 + (1.0 - b1) * g;
+                let vk = b2 * v0 + (1.0 - b2) * g * g;
+                m.write(mk);
+                v.write(vk);
+                p.write(p0 - lr * ((mk / c1) / ((vk / c2).sqrt() + eps)));
             }
         };
         type Out<'a> = (&'a mut [MaybeUninit<f32>], &'a mut [MaybeUninit<f32>], &'a mut [MaybeUninit<f32>]);
