@@ -946,8 +946,6 @@ pub struct TrainRecord {
     pub task: Task,
     pub image_size: usize,
     pub data_collect: serde_json::Value,
-    /// Hash of the training code (build.rs): a checkpoint from other code is not resumed.
-    pub code: String,
     /// Fingerprints of the pipeline stages trained on (empty outside a pipeline).
     pub inputs: BTreeMap<String, String>,
     pub config: TrainConfig,
@@ -964,7 +962,6 @@ impl Trainer {
             task: self.task,
             image_size: self.enc.shape.image_size,
             data_collect: collect,
-            code: crate::code_hash::TRAIN.into(),
             inputs: BTreeMap::new(),
             config: self.cfg.clone(),
             versions: crate::versions(),
@@ -997,6 +994,9 @@ impl Trainer {
         let mut meta = self.metadata(record)?;
         meta.insert("progress".into(), serde_json::to_string(&self.progress)?);
         meta.insert("adam_t".into(), self.adam.t.to_string());
+        // The training code's hash, in the checkpoint only: a checkpoint from other code is not
+        // resumed, while the finished model records what it computed, not the text that did.
+        meta.insert("code".into(), crate::code_hash::TRAIN.into());
         save_safetensors(path, &tensors, meta)
     }
 
@@ -1012,7 +1012,7 @@ impl Trainer {
                 && saved.image_size == record.image_size
                 && saved.task == record.task
                 && saved.data_collect == record.data_collect
-                && saved.code == record.code
+                && meta.get("code").map(String::as_str) == Some(crate::code_hash::TRAIN)
                 && saved.inputs == record.inputs,
             "checkpoint {} was written with another configuration, dataset or code: remove it or train without --resume",
             path.display()
@@ -1040,7 +1040,8 @@ pub fn checkpoint_matches(path: &Path, cfg: &TrainConfig, data_dir: &Path, input
         let data = serde_json::to_value(crate::dataset::read_dataset_info(data_dir).ok()?.collect).ok()?;
         let same_cfg =
             serde_json::to_value(&saved.config).ok()? == serde_json::to_value(cfg.clone().resolve(saved.task)).ok()?;
-        Some(same_cfg && saved.data_collect == data && saved.code == crate::code_hash::TRAIN && &saved.inputs == inputs)
+        let same_code = st.metadata().as_ref()?.get("code").map(String::as_str) == Some(crate::code_hash::TRAIN);
+        Some(same_cfg && saved.data_collect == data && same_code && &saved.inputs == inputs)
     };
     read().unwrap_or(false)
 }

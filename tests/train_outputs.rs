@@ -158,7 +158,6 @@ fn record(t: &Trainer) -> train::TrainRecord {
         task: t.task,
         image_size: t.enc.shape.image_size,
         data_collect: serde_json::Value::Null,
-        code: pve::code_hash::TRAIN.into(),
         inputs: Default::default(),
         config: t.cfg.clone(),
         versions: pve::versions(),
