@@ -6,10 +6,11 @@ use std::time::Instant;
 
 use anyhow::Result;
 
-use crate::collect::{self, CollectArgs, CollectOptions};
-use crate::dataset::Dataset;
-use crate::episode;
-use crate::sim::Simulator;
+use crate::data::dataset::CollectArgs;
+use crate::data::dataset::Dataset;
+use crate::data::episode;
+use crate::data::sim::Simulator;
+use crate::stages::collect::{self, CollectOptions};
 
 /// Collect throughput: raw MuJoCo step + render on one thread (the ceiling), then the whole
 /// collect (simulate, render, encode, compress, write) with 1 and with `max_workers` workers.
@@ -68,12 +69,12 @@ fn scratch_dir(tag: usize) -> PathBuf {
 /// Training-step throughput: forward + backward + Adam of one mini-batch (B sequences x T
 /// steps) of `size` x `size` frames, the real [`Trainer::step`] on synthetic frames.
 pub fn train_bench(size: usize, steps: usize, batch_sequences: usize, alpha: f64) -> Result<String> {
-    use crate::task::Task;
-    use crate::train::{TrainConfig, Trainer, losses, sample_batch, weighted_sum};
+    use crate::data::task::Task;
+    use crate::stages::train::{TrainConfig, Trainer, losses, sample_batch, weighted_sum};
     let mut cfg = TrainConfig::paper(Task::Pendulum);
     cfg.batch_sequences = batch_sequences;
     cfg.alpha = alpha;
-    let mut trainer = Trainer::new(cfg.clone(), Task::Pendulum, size, crate::train::default_device()?)?;
+    let mut trainer = Trainer::new(cfg.clone(), Task::Pendulum, size, crate::stages::train::default_device()?)?;
     // Phase 2 at full alpha exercises every prior; alpha = 0 is phase 1 (2 priors).
     if alpha > 0.0 {
         trainer.progress.phase = 2;
@@ -114,8 +115,8 @@ pub fn train_bench(size: usize, steps: usize, batch_sequences: usize, alpha: f64
         }
         Ok(parts)
     })?;
-    let [fwd, bwd, adam] = parts.map(|p| median(p) * 1e3);
-    let median = median(times.clone());
+    let [fwd, bwd, adam] = parts.map(|p| crate::stats::median(p) * 1e3);
+    let median = crate::stats::median(times.clone());
     let best = times.iter().copied().fold(f64::INFINITY, f64::min);
     // The best step too: on a shared machine the median moves with the neighbours' load.
     Ok(format!(
@@ -128,14 +129,9 @@ pub fn train_bench(size: usize, steps: usize, batch_sequences: usize, alpha: f64
     ))
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
-}
-
-fn synthetic_episodes(size: usize, steps: usize, n: usize) -> Vec<crate::episode::Episode> {
+fn synthetic_episodes(size: usize, steps: usize, n: usize) -> Vec<crate::data::episode::Episode> {
     (0..n)
-        .map(|id| crate::episode::Episode {
+        .map(|id| crate::data::episode::Episode {
             id: id as u32,
             steps,
             size,

@@ -4,10 +4,17 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Args, Parser, Subcommand};
-use pve::collect::{self, CollectArgs, CollectOptions, Shard};
-use pve::pipeline::Stage;
-use pve::runner::{self, RunOptions, Runner};
-use pve::task::Task;
+use pve::data::dataset::CollectArgs;
+use pve::data::inspect;
+use pve::data::task::Task;
+use pve::pipeline::runner::{self, RunOptions, Runner};
+use pve::stage::{self as stages, Ctx, Existing, Resume, Stage};
+use pve::stages::collect::{Collect, Shard};
+use pve::stages::encode::Encode;
+use pve::stages::nfq::Nfq;
+use pve::stages::probe::Probe;
+use pve::stages::train::{Train, TrainConfig};
+use pve::stages::viz::{Viz, VizConfig};
 
 #[derive(Parser)]
 #[command(name = "pve", version, about = "Position-Velocity Encoders: state representations from pixels")]
@@ -34,7 +41,8 @@ enum Command {
         /// Seed (overrides the config file's).
         #[arg(long)]
         seed: Option<u64>,
-        /// Continue from the checkpoint in --out.
+        /// Require continuing an interrupted run of this command (its checkpoint in the hidden
+        /// work directory beside --out); without it, training continues when it can.
         #[arg(long)]
         resume: bool,
     },
@@ -158,14 +166,14 @@ struct RunCmd {
     #[command(flatten)]
     root: RootArg,
     /// Rerun this stage even if it is up to date (repeatable).
-    #[arg(long, value_parser = parse_stage)]
-    force: Vec<Stage>,
+    #[arg(long)]
+    force: Vec<String>,
     /// Run only up to this stage (it and what it depends on).
-    #[arg(long, value_parser = parse_stage)]
-    until: Option<Stage>,
+    #[arg(long)]
+    until: Option<String>,
     /// Run only this stage (its inputs must be up to date).
-    #[arg(long, value_parser = parse_stage, conflicts_with = "until")]
-    only: Option<Stage>,
+    #[arg(long, conflicts_with = "until")]
+    only: Option<String>,
     /// Print the plan without running anything.
     #[arg(long)]
     dry_run: bool,
@@ -175,10 +183,6 @@ struct RunCmd {
     /// Print a machine-readable summary (JSON) at the end.
     #[arg(long)]
     json: bool,
-}
-
-fn parse_stage(s: &str) -> Result<Stage, String> {
-    Stage::parse(s).map_err(|e| e.to_string())
 }
 
 #[derive(Args)]
@@ -302,92 +306,44 @@ fn main() -> ExitCode {
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
-    use std::io::IsTerminal;
     match cli.command {
         Command::Collect(c) => {
-            let args = c.data.resolve();
-            let mut opts =
-                CollectOptions { shard: c.shard, progress: std::io::stderr().is_terminal(), ..Default::default() };
-            if let Some(w) = c.workers {
-                opts.workers = w;
-            }
-            let r = collect::collect(&args, &c.out, &opts)?;
-            println!(
-                "collect {} ({}): {} episodes, {} frames in {} files, {:.1} s, {:.0} frames/s{}",
-                args.task,
-                args.camera,
-                r.episodes,
-                r.frames,
-                r.files,
-                r.seconds,
-                r.frames_per_second(),
-                if r.complete { "" } else { " (shard done; manifest waits for the other shards)" }
-            );
+            let stage = Collect::new(c.data.resolve(), c.shard);
+            one_stage(&stage, c.out, &[], c.workers, Resume::Never, None)
         }
         Command::Train { data, out, config, seed, resume } => {
-            let mut cfg: pve::train::TrainConfig = read_toml(config.as_deref())?;
+            let mut cfg: TrainConfig = read_toml(config.as_deref())?;
             if let Some(s) = seed {
                 cfg.seed = s;
             }
-            let progress = std::io::stderr().is_terminal();
-            let r = pve::train::train(
-                &data,
-                &out,
-                &cfg,
-                &pve::train::TrainOptions { resume, progress, inputs: Default::default() },
-            )?;
-            println!(
-                "train: {} steps ({} in phase 1) in {:.1} s, validation loss {:.4}; model in {}",
-                r.steps,
-                r.phase1_steps,
-                r.seconds,
-                r.final_val.unwrap_or(f64::NAN),
-                out.join(pve::train::MODEL).display()
-            );
+            let resume = if resume { Resume::Required } else { Resume::Auto };
+            one_stage(&Train { cfg }, out, &[("collect_train", data)], None, resume, None)
         }
         Command::Encode { model, train, test, out } => {
-            let r = into_new_dir(&out, |tmp| pve::encode::encode(&model, &train, &test, tmp))?;
-            println!("encode: {} frames in {:.1} s into {}", r.frames, r.seconds, out.display());
+            let inputs = [("train", model), ("collect_train", train), ("collect_test", test)];
+            one_stage(&Encode, out, &inputs, None, Resume::Never, None)
         }
         Command::Probe { encoded, out, config } => {
-            let cfg: pve::probe::ProbeConfig = read_toml(config.as_deref())?;
-            let r = into_new_dir(&out, |tmp| pve::probe::probe(&encoded, tmp, &cfg))?;
-            print!("{}", r.markdown);
+            let stage = Probe { cfg: read_toml(config.as_deref())? };
+            one_stage(&stage, out, &[("encode", encoded)], None, Resume::Never, None)
         }
         Command::Nfq { model, encoded, out, config, workers } => {
-            let cfg: pve::nfq::NfqConfig = read_toml(config.as_deref())?;
-            let workers = workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-            let progress = std::io::stderr().is_terminal();
-            let r = into_new_dir(&out, |tmp| pve::control::nfq(&model, &encoded, tmp, &cfg, workers, progress))?;
-            print!("{}", r.markdown);
+            let stage = Nfq { cfg: read_toml(config.as_deref())? };
+            one_stage(&stage, out, &[("train", model), ("encode", encoded)], workers, Resume::Never, None)
         }
         Command::Viz { model, encoded, test, nfq, out, episode, name } => {
-            let name =
-                name.unwrap_or_else(|| out.file_name().map_or("pve".into(), |n| n.to_string_lossy().into_owned()));
-            let inp = pve::viz::VizInputs {
-                experiment: &name,
-                train: &model,
-                encoded: &encoded,
-                test_data: &test,
-                nfq: nfq.as_deref(),
-                episode,
-            };
-            let r = into_new_dir(&out, |tmp| pve::viz::viz(&inp, tmp))?;
-            let ev: Vec<String> = r.explained.iter().map(|e| format!("{e:.3}")).collect();
-            println!(
-                "viz: {} points, {} training snapshots, PCA explained variance {}; open with: rerun {}",
-                r.points,
-                r.snapshots,
-                ev.join(" / "),
-                out.join(pve::viz::RECORDING).display()
-            );
+            let mut inputs = vec![("train", model), ("encode", encoded), ("collect_test", test)];
+            inputs.extend(nfq.map(|n| ("nfq", n)));
+            let stage = Viz { cfg: VizConfig { episode } };
+            one_stage(&stage, out, &inputs, None, Resume::Never, name)
         }
         Command::Inspect { path, sheet, sheet_rows } => {
-            print!("{}", pve::inspect::inspect(&path)?);
+            print!("{}", inspect::inspect(&path)?);
             if let Some(png) = sheet {
-                pve::inspect::contact_sheet(&path, &png, sheet_rows)?;
+                inspect::contact_sheet(&path, &png, sheet_rows)?;
                 println!("  contact sheet: {}", png.display());
             }
+            Ok(())
         }
         Command::Run(r) => {
             let runner = Runner::new(&r.file, &r.root.resolve())?;
@@ -403,28 +359,59 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 let v = serde_json::json!({ "experiment": runner.pipeline.experiment, "stages": reports });
                 println!("{}", serde_json::to_string_pretty(&v)?);
             }
+            Ok(())
         }
         Command::Status { file, root, json } => {
             let runner = Runner::new(&file, &root.resolve())?;
             let status = runner.status();
             if json {
                 let v: Vec<_> =
-                    status.iter().map(|(s, f)| serde_json::json!({ "stage": s.name(), "status": f.label() })).collect();
+                    status.iter().map(|(s, f)| serde_json::json!({ "stage": s, "status": f.label() })).collect();
                 println!("{}", serde_json::to_string_pretty(&v)?);
             } else {
                 println!("experiment {} ({})", runner.pipeline.experiment, runner.dir.display());
                 for (s, f) in status {
-                    println!("  {:<14} {}", s.name(), f.label());
+                    println!("  {s:<14} {}", f.label());
                 }
             }
+            Ok(())
         }
         Command::Bench(BenchCmd::Train { size, steps, batch, alpha }) => {
             print!("{}", pve::bench::train_bench(size, steps, batch, alpha)?);
+            Ok(())
         }
         Command::Bench(BenchCmd::Collect { data, workers }) => {
-            let workers = workers.unwrap_or_else(|| CollectOptions::default().workers);
-            print!("{}", pve::bench::collect_bench(&data.resolve(), workers)?);
+            print!("{}", pve::bench::collect_bench(&data.resolve(), workers.unwrap_or_else(stages::default_workers))?);
+            Ok(())
         }
+    }
+}
+
+/// Runs one stage on the directories named on the command line (its output must not exist
+/// yet) and prints its summary.
+fn one_stage(
+    stage: &dyn Stage,
+    out: PathBuf,
+    inputs: &[(&str, PathBuf)],
+    workers: Option<usize>,
+    resume: Resume,
+    name: Option<String>,
+) -> anyhow::Result<()> {
+    use std::io::IsTerminal;
+    let experiment = name.unwrap_or_else(|| out.file_name().map_or("pve".into(), |n| n.to_string_lossy().into_owned()));
+    let ctx = Ctx {
+        inputs: inputs.iter().map(|(k, v)| (k.to_string(), v.clone())).collect(),
+        fingerprints: Default::default(),
+        out: out.clone(),
+        experiment,
+        resume: false,
+        progress: std::io::stderr().is_terminal(),
+        workers: workers.unwrap_or_else(stages::default_workers),
+    };
+    let s = stages::commit(stage, ctx, Existing::Refuse, resume)?;
+    println!("{}: {} -> {}", stage.name(), s.line, out.display());
+    if let Some(report) = s.report {
+        print!("{report}");
     }
     Ok(())
 }
@@ -434,16 +421,4 @@ fn read_toml<T: serde::de::DeserializeOwned + Default>(path: Option<&std::path::
     let Some(path) = path else { return Ok(T::default()) };
     let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))?;
     toml::from_str(&text).map_err(|e| anyhow::anyhow!("in {}: {e}", path.display()))
-}
-
-/// Builds an output directory under a temporary name and renames it to `out` when complete,
-/// so an interrupted command leaves nothing that looks finished. `out` must not exist yet.
-fn into_new_dir<R>(out: &std::path::Path, f: impl FnOnce(&std::path::Path) -> anyhow::Result<R>) -> anyhow::Result<R> {
-    anyhow::ensure!(!out.exists(), "output {} exists: remove it or choose another --out", out.display());
-    let tmp = pve::mcap_file::temp_path(out);
-    let r = f(&tmp).and_then(|r| std::fs::rename(&tmp, out).map(|()| r).map_err(Into::into));
-    if r.is_err() {
-        let _ = std::fs::remove_dir_all(&tmp);
-    }
-    r
 }

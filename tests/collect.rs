@@ -8,12 +8,13 @@ use std::path::Path;
 use common::python;
 use std::process::Command;
 
-use pve::collect::{self, CollectArgs, CollectOptions, Shard};
-use pve::dataset::Dataset;
-use pve::episode::{self, Episode};
-use pve::mcap_file;
-use pve::sim::Simulator;
-use pve::task::Task;
+use pve::data::dataset::CollectArgs;
+use pve::data::dataset::Dataset;
+use pve::data::episode::{self, Episode};
+use pve::data::mcap_file;
+use pve::data::sim::Simulator;
+use pve::data::task::Task;
+use pve::stages::collect::{self, CollectOptions, Shard};
 use sha2::{Digest, Sha256};
 
 fn small(task: Task, camera: &str) -> CollectArgs {
@@ -203,7 +204,7 @@ fn python_mcap_readers_decode_images_and_states() {
     assert_eq!(v["state"]["targets_names"], Task::BallInCup.target_names().join(","));
     assert_eq!(v["counts"]["/camera/front"], 10, "2 episodes x 5 steps in the first file");
     assert_eq!(v["metadata"]["pve"]["task"], "ball_in_cup");
-    assert_eq!(v["metadata"]["pve"]["mujoco_version"], pve::sim::mujoco_version());
+    assert_eq!(v["metadata"]["pve"]["mujoco_version"], pve::data::sim::mujoco_version());
 }
 
 /// Runs the binary; returns (success, stderr).

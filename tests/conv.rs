@@ -2,10 +2,10 @@
 //! batch 1, thread-count independence, and whole training runs.
 
 use candle_core::{DType, Device, Tensor, Var};
-use pve::conv::{Kernels, conv_relu};
-use pve::encoder::{Encoder, EncoderShape};
-use pve::task::Task;
-use pve::train::{Convergence, TrainConfig, Trainer, sample_batch};
+use pve::data::task::Task;
+use pve::kernels::conv::{Kernels, conv_relu};
+use pve::model::encoder::{Encoder, EncoderShape};
+use pve::stages::train::{Convergence, TrainConfig, Trainer, sample_batch};
 use rand::{Rng, SeedableRng};
 
 fn random(shape: &[usize], seed: u64, scale: f32) -> Tensor {
@@ -152,7 +152,7 @@ fn training_with_the_fast_op_follows_the_reference_loss_curve() {
     let episodes: Vec<_> = (0..4)
         .map(|id| {
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(id);
-            pve::episode::Episode {
+            pve::data::episode::Episode {
                 id: id as u32,
                 steps: 12,
                 size: 20,
@@ -184,7 +184,7 @@ fn training_with_the_fast_op_follows_the_reference_loss_curve() {
         let alpha = t.alpha();
         let mut eval = |reference: bool| -> Vec<(f64, Vec<f32>)> {
             t.enc.reference = reference;
-            pve::train::losses(&t.enc, &batch, alpha, &active)
+            pve::stages::train::losses(&t.enc, &batch, alpha, &active)
                 .unwrap()
                 .iter()
                 .map(|(_, l)| {

@@ -1,7 +1,7 @@
 //! NFQ learns on problems whose answer is known; its targets are what the docs say.
 
-use pve::nfq::{self, Env, NfqConfig, Outcome, QNet, Transition};
-use pve::task::Task;
+use pve::data::task::Task;
+use pve::stages::nfq::algorithm::{self, Env, NfqConfig, Outcome, QNet, Transition};
 
 /// A chain of `n` cells; actions left / stay / right; reward pos / (n - 1) per decision (1 in
 /// the last cell). From cell 0 the optimal policy walks right and then stays.
@@ -49,7 +49,7 @@ impl Env for Chain {
 fn nfq_learns_the_optimal_policy_of_a_chain() {
     let mut env = Chain { n: 6, pos: 0, horizon: 12 };
     let cfg = NfqConfig { epochs: 30, hidden: 32, epsilon: 0.3, fit_epochs: 30, ..Default::default() };
-    let (q, curve) = nfq::run_trial(&mut env, &cfg, 0, &mut |_| {}).unwrap();
+    let (q, curve) = algorithm::run_trial(&mut env, &cfg, 0, &mut |_| {}).unwrap();
     // Optimal return: 0.2 + 0.4 + 0.6 + 0.8 walking to the end, then 8 decisions at 1.
     let optimal = 10.0;
     let last = curve.last().unwrap();
@@ -78,7 +78,7 @@ fn nfq_trials_are_reproducible() {
     let cfg = NfqConfig { epochs: 4, hidden: 16, ..Default::default() };
     let run = || {
         let mut env = Chain { n: 4, pos: 0, horizon: 6 };
-        let (_, r) = nfq::run_trial(&mut env, &cfg, 3, &mut |_| {}).unwrap();
+        let (_, r) = algorithm::run_trial(&mut env, &cfg, 3, &mut |_| {}).unwrap();
         r.into_iter().map(|e| (e.ret, e.loss, e.transitions)).collect::<Vec<_>>()
     };
     assert_eq!(run(), run());
@@ -96,12 +96,12 @@ fn targets_are_reward_plus_best_next_q_clamped() {
         Transition { state: vec![0.0, 0.0], action: 2, rescaled: -20.0, next: next.clone(), terminal: false },
         Transition { state: vec![0.0, 0.0], action: 2, rescaled: 0.5, next: next.clone(), terminal: true },
     ];
-    let t = nfq::targets(&q, &batch, 1.0, 10.0).unwrap();
+    let t = algorithm::targets(&q, &batch, 1.0, 10.0).unwrap();
     assert!((t[0] - (-0.5 + best).clamp(-10.0, 0.0)).abs() < 1e-6, "{t:?} vs best next {best}");
     assert_eq!(t[1], -0.5, "terminal: no future");
     assert_eq!(t[2], -10.0, "clamped to -max_cost");
     assert_eq!(t[3], 0.0, "clamped to 0: no return is positive");
-    let t_disc = nfq::targets(&q, &batch[..1], 0.5, 10.0).unwrap();
+    let t_disc = algorithm::targets(&q, &batch[..1], 0.5, 10.0).unwrap();
     assert!((t_disc[0] - (-0.5 + 0.5 * best).clamp(-10.0, 0.0)).abs() < 1e-6);
 }
 
@@ -126,7 +126,7 @@ fn fit_reduces_the_error_on_the_taken_actions_only() {
             .sum::<f64>()
     };
     let before = err(&q);
-    nfq::fit(&q, &batch, &targets, 200).unwrap();
+    algorithm::fit(&q, &batch, &targets, 200).unwrap();
     let after = err(&q);
     assert!(after < 0.05 * before && after < 0.01, "squared error {before} -> {after}");
 
@@ -139,7 +139,7 @@ fn fit_reduces_the_error_on_the_taken_actions_only() {
     };
     let hidden = |q: &QNet| q.params[0].1.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap();
     let (w0, b0, h0) = (out(&q).0, out(&q).1, hidden(&q));
-    nfq::fit(&q, &on0, &targets, 20).unwrap();
+    algorithm::fit(&q, &on0, &targets, 20).unwrap();
     let (w1, b1) = out(&q);
     for r in 0..16 {
         assert_ne!(w0[r][0], w1[r][0], "action 0's weights are fitted");
@@ -181,9 +181,9 @@ fn bad_nfq_settings_are_named() {
 /// control step apart, for any action repeat: checked against frames rendered by hand.
 #[test]
 fn the_control_state_is_position_and_alpha_times_the_last_step() {
-    use pve::control::{TaskEnv, View};
-    use pve::encoder::{Encoder, EncoderShape};
-    use pve::sim::Simulator;
+    use pve::data::sim::Simulator;
+    use pve::model::encoder::{Encoder, EncoderShape};
+    use pve::stages::nfq::{TaskEnv, View};
     let enc = Encoder::new(
         EncoderShape { image_size: 16, state_dim: 3 },
         7,

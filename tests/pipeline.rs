@@ -84,7 +84,7 @@ fn unchanged_pipeline_reruns_nothing_and_a_changed_key_reruns_its_stage() {
     );
     assert_eq!(actions(&e.run(&[])), ["skipped", "ran", "skipped", "ran", "ran", "ran", "ran"]);
     assert_eq!(std::fs::read(e.dir().join("collect_train/manifest.parquet")).unwrap(), train_manifest);
-    let ds = pve::dataset::Dataset::open(&e.dir().join("collect_test")).unwrap();
+    let ds = pve::data::dataset::Dataset::open(&e.dir().join("collect_test")).unwrap();
     assert_eq!(ds.manifest.len(), 5);
 
     // A training key: only train reruns; the collected episodes are reused.
@@ -167,7 +167,7 @@ fn a_stage_killed_mid_way_is_rerun_and_leaves_nothing_that_looks_finished() {
     // Wait (no fixed sleep) until the stage has written into its temporary directory.
     let tmp_has_file = || {
         std::fs::read_dir(e.dir()).ok().into_iter().flatten().flatten().any(|d| {
-            d.file_name().to_string_lossy().starts_with(".tmp-collect_train")
+            d.file_name().to_string_lossy() == ".collect_train.partial"
                 && std::fs::read_dir(d.path())
                     .map(|r| r.flatten().any(|f| f.file_name().to_string_lossy().starts_with("episodes-")))
                     .unwrap_or(false)
@@ -188,10 +188,10 @@ fn a_stage_killed_mid_way_is_rerun_and_leaves_nothing_that_looks_finished() {
         .unwrap()
         .flatten()
         .map(|d| d.file_name().to_string_lossy().into_owned())
-        .filter(|n| n.starts_with(".tmp-") || n.starts_with(".old-"))
+        .filter(|n| n.ends_with(".partial") || n.ends_with(".old"))
         .collect();
     assert!(leftovers.is_empty(), "temporary directories left behind: {leftovers:?}");
-    assert_eq!(pve::dataset::Dataset::open(&e.dir().join("collect_train")).unwrap().manifest.len(), 400);
+    assert_eq!(pve::data::dataset::Dataset::open(&e.dir().join("collect_train")).unwrap().manifest.len(), 400);
 
     // Output renamed into place but the stamp never written (killed in between): stale.
     std::fs::remove_file(e.dir().join(".stamps/collect_test.json")).unwrap();
@@ -285,15 +285,17 @@ fn an_interrupted_training_resumes_from_its_checkpoint() {
     );
     // What a training killed after its first checkpoint leaves behind.
     let p = pve::pipeline::Pipeline::load(&e.file).unwrap();
-    let data = pve::train::TrainData::load(&e.dir().join("collect_train"), &p.train).unwrap();
-    let tmp = e.dir().join(".tmp-train-4242");
+    let cfg: pve::stages::train::TrainConfig = serde_json::from_value(p.stage("train").unwrap().config()).unwrap();
+    let data = pve::stages::train::TrainData::load(&e.dir().join("collect_train"), &cfg).unwrap();
+    let tmp = pve::stage::work_dir(&e.dir().join("train"));
     std::fs::create_dir_all(&tmp).unwrap();
-    let mut t = pve::train::Trainer::new(p.train.clone(), p.collect_train.task, 16, candle_core::Device::Cpu).unwrap();
+    let task = pve::data::task::Task::Pendulum;
+    let mut t = pve::stages::train::Trainer::new(cfg, task, 16, candle_core::Device::Cpu).unwrap();
     let mut record = t.record(&e.dir().join("collect_train")).unwrap();
     let stamp: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(e.dir().join(".stamps/collect_train.json")).unwrap()).unwrap();
     record.inputs.insert("collect_train".into(), stamp["fingerprint"].as_str().unwrap().into());
-    let ckpt = tmp.join(pve::train::CHECKPOINT);
+    let ckpt = tmp.join(pve::stages::train::CHECKPOINT);
     let _ = t.run(
         &data,
         |_| {},
@@ -309,5 +311,5 @@ fn an_interrupted_training_resumes_from_its_checkpoint() {
     assert_eq!(v["stages"][2]["action"], "ran");
     assert!(v["stages"][2]["summary"].as_str().unwrap().ends_with("(resumed)"), "{v}");
     assert!(!tmp.exists());
-    assert!(!e.dir().join("train").join(pve::train::CHECKPOINT).exists());
+    assert!(!e.dir().join("train").join(pve::stages::train::CHECKPOINT).exists());
 }

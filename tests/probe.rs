@@ -2,11 +2,12 @@
 //! equal hand-computed values; the encode table has one row per frame with its columns.
 
 use candle_core::{DType, Device};
-use pve::collect::{self, CollectArgs, CollectOptions};
-use pve::encode;
-use pve::encoder::{Encoder, EncoderShape};
-use pve::probe::{self, ProbeConfig};
-use pve::task::Task;
+use pve::data::dataset::CollectArgs;
+use pve::data::task::Task;
+use pve::model::encoder::{Encoder, EncoderShape};
+use pve::stages::collect::{self, CollectOptions};
+use pve::stages::encode;
+use pve::stages::probe::{self, ProbeConfig};
 use rand::{Rng, SeedableRng};
 
 fn quick_cfg() -> ProbeConfig {
@@ -76,7 +77,7 @@ fn encode_writes_one_row_per_frame_with_the_documented_columns() {
     let args = CollectArgs { episodes: 3, steps: 6, size: 16, seed: 2, ..CollectArgs::new(Task::Cartpole) };
     let data = tmp.path().join("d");
     collect::collect(&args, &data, &CollectOptions { workers: 1, shard: None, progress: false }).unwrap();
-    let episodes = pve::dataset::Dataset::open(&data).unwrap().read_all().unwrap();
+    let episodes = pve::data::dataset::Dataset::open(&data).unwrap().read_all().unwrap();
     let enc = Encoder::new(EncoderShape { image_size: 16, state_dim: 4 }, 1, DType::F32, &Device::Cpu).unwrap();
     let e = encode::encode_episodes(&enc, 10.0, Task::Cartpole, &episodes).unwrap();
     let path = tmp.path().join("t.parquet");
@@ -114,7 +115,7 @@ fn encode_writes_one_row_per_frame_with_the_documented_columns() {
 #[test]
 fn regressor_gradients_match_candle_autograd() {
     use candle_core::{Tensor, Var};
-    use pve::mlp::Mlp;
+    use pve::model::mlp::Mlp;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
     let (n, sizes) = (7, [3, 5, 4, 2]);
     let net = Mlp::new(&sizes, &mut rng);

@@ -4,11 +4,11 @@
 use std::collections::BTreeMap;
 
 use candle_core::{DType, Device, Tensor};
-use pve::encoder::{Encoder, EncoderShape};
-use pve::episode::Episode;
-use pve::priors::{self, Prior};
-use pve::task::Task;
-use pve::train::{self, Batch, Convergence, TrainConfig, TrainData, Trainer};
+use pve::data::episode::Episode;
+use pve::data::task::Task;
+use pve::model::encoder::{Encoder, EncoderShape};
+use pve::model::priors::{self, Prior};
+use pve::stages::train::{self, Batch, Convergence, TrainConfig, TrainData, Trainer};
 
 fn t3(v: &[f64], shape: (usize, usize, usize)) -> Tensor {
     Tensor::from_vec(v.to_vec(), shape, &Device::Cpu).unwrap()
@@ -283,7 +283,7 @@ fn settings_that_cannot_train_are_rejected() {
     };
     assert!(err(short, Task::Pendulum).contains("must exceed train.ramp_steps"));
     // Ball in cup uses controllability (2 action dims) also under auto weights.
-    let auto = TrainConfig { state_dim: 1, weights: pve::train::Weights::Auto, ..base.clone() };
+    let auto = TrainConfig { state_dim: 1, weights: pve::stages::train::Weights::Auto, ..base.clone() };
     assert!(err(auto, Task::BallInCup).contains("needs state_dim >= 2"));
     assert!(TrainConfig { state_dim: 1, ..base }.resolve(Task::Pendulum).validate(Task::Pendulum).is_ok());
 }
@@ -310,9 +310,10 @@ fn fused_adam_matches_the_tensor_formula() {
         c.1.set(a.1.as_tensor()).unwrap();
     }
     let start: Vec<Vec<f32>> = p32.iter().map(|(_, v)| v.as_tensor().to_vec1().unwrap()).collect();
-    let (mut adam32, mut adam64) = (train::Adam::new(&p32, 1e-2).unwrap(), train::Adam::new(&p64, 1e-2).unwrap());
+    let (mut adam32, mut adam64) =
+        (pve::model::adam::Adam::new(&p32, 1e-2).unwrap(), pve::model::adam::Adam::new(&p64, 1e-2).unwrap());
     // The same f32 run again on one thread: the chunks must not change a bit.
-    let mut adam_alone = train::Adam::new(&p32_alone, 1e-2).unwrap();
+    let mut adam_alone = pve::model::adam::Adam::new(&p32_alone, 1e-2).unwrap();
     let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
     for step in 0..4 {
         for (p, adam, pool) in

@@ -8,11 +8,12 @@ use common::python;
 use std::process::Command;
 
 use candle_core::Device;
-use pve::collect::{self, CollectArgs, CollectOptions};
-use pve::encoder::Encoder;
-use pve::priors::Prior;
-use pve::task::Task;
-use pve::train::{self, Convergence, TrainConfig, TrainData, Trainer};
+use pve::data::dataset::CollectArgs;
+use pve::data::task::Task;
+use pve::model::encoder::Encoder;
+use pve::model::priors::Prior;
+use pve::stages::collect::{self, CollectOptions};
+use pve::stages::train::{self, Convergence, TrainConfig, TrainData, Trainer};
 
 const BIN: &str = env!("CARGO_BIN_EXE_pve");
 
@@ -71,7 +72,7 @@ fn pve_train_writes_a_model_python_can_load_and_a_complete_log() {
         serde_json::from_str(&std::fs::read_to_string(out.join("config.json")).unwrap()).unwrap();
     assert_eq!(record["config"]["seed"], 4);
     assert_eq!(record["config"]["weights"]["inertia"], 0.1, "paper weights resolved for the pendulum");
-    assert_eq!(record["versions"]["mujoco"], pve::sim::mujoco_version());
+    assert_eq!(record["versions"]["mujoco"], pve::data::sim::mujoco_version());
     assert!(record["versions"]["candle-core"].is_string());
 
     // The log: one row per logged step (first step and every 3rd), all columns present.

@@ -8,7 +8,7 @@ use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use pve::viz::Pca;
+use pve::stages::viz::Pca;
 
 const BIN: &str = env!("CARGO_BIN_EXE_pve");
 
@@ -93,14 +93,17 @@ fn png_content(path: &Path) -> (f64, usize) {
 fn smoke_pipeline_writes_nfq_curves_and_a_verified_recording() {
     let (_tmp, dir) = smoke();
     let p = pve::pipeline::Pipeline::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/smoke.toml")).unwrap();
+    let config = |stage: &str| p.stage(stage).unwrap().config();
+    let nfq: pve::stages::nfq::algorithm::NfqConfig = serde_json::from_value(config("nfq")).unwrap();
+    let collect_test: pve::data::dataset::CollectArgs = serde_json::from_value(config("collect_test")).unwrap();
 
     // NFQ: one row per (source, trial, epoch).
-    let rows = pve::control::read_curves(&dir.join("nfq/curves.parquet")).unwrap();
+    let rows = pve::stages::nfq::read_curves(&dir.join("nfq/curves.parquet")).unwrap();
     let keys: BTreeSet<(String, usize, usize)> =
         rows.iter().map(|r| (r.source.clone(), r.trial, r.result.epoch)).collect();
-    let n = p.nfq.sources.len() * p.nfq.trials * p.nfq.epochs;
+    let n = nfq.sources.len() * nfq.trials * nfq.epochs;
     assert_eq!((rows.len(), keys.len()), (n, n));
-    let horizon = p.nfq.horizon.unwrap() as f64;
+    let horizon = nfq.horizon.unwrap() as f64;
     assert!(rows.iter().all(|r| (0.0..=horizon).contains(&r.result.ret)), "returns outside [0, horizon]");
     // epochs.parquet: per (source, epoch) the mean, standard error, min and max over trials.
     let out = Command::new(common::python())
@@ -121,7 +124,7 @@ fn smoke_pipeline_writes_nfq_curves_and_a_verified_recording() {
         .unwrap();
     assert!(out.status.success(), "epochs.parquet check failed:\n{}", String::from_utf8_lossy(&out.stderr));
     let n_epochs: usize = String::from_utf8_lossy(&out.stdout).trim().parse().unwrap();
-    assert_eq!(n_epochs, p.nfq.sources.len() * p.nfq.epochs);
+    assert_eq!(n_epochs, nfq.sources.len() * nfq.epochs);
     for f in ["curves.png", "summary.md", "q_networks.safetensors"] {
         assert!(dir.join("nfq").join(f).exists(), "nfq/{f} missing");
     }
@@ -142,17 +145,17 @@ fn smoke_pipeline_writes_nfq_curves_and_a_verified_recording() {
     let out = Command::new(common::python()).arg(&script).arg(&rrd).output().unwrap();
     assert!(out.status.success(), "read_rrd.py failed:\n{}", String::from_utf8_lossy(&out.stderr));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    let test_frames = (p.collect_test.episodes * p.collect_test.steps) as u64;
-    let steps = p.collect_test.steps as u64;
+    let test_frames = (collect_test.episodes * collect_test.steps) as u64;
+    let steps = collect_test.steps as u64;
     assert_eq!(v["/states/positions"]["points"], test_frames, "{v}");
     assert_eq!(v["/camera"]["rows"], steps, "{v}");
     assert_eq!(v["/states/sequence"]["rows"], steps, "{v}");
     assert_eq!(v["/states/sequence"]["last_points"], steps, "{v}");
     assert_eq!(v["/states/sequence/velocity"]["rows"], steps - 1, "first step has no velocity: {v}");
-    let snapshots = pve::viz::read_snapshots(&dir.join("train/snapshots.parquet")).unwrap();
+    let snapshots = pve::stages::viz::read_snapshots(&dir.join("train/snapshots.parquet")).unwrap();
     assert!(snapshots.len() >= 3, "snapshots at step 0, every 5 steps and the end");
     assert_eq!(v["/training/states"]["rows"], snapshots.len() as u64, "{v}");
-    assert_eq!(v["/nfq/trained/mean"]["rows"], p.nfq.epochs as u64, "{v}");
+    assert_eq!(v["/nfq/trained/mean"]["rows"], nfq.epochs as u64, "{v}");
     assert!(v["/training/loss/variation"]["rows"].as_u64().unwrap() > 0, "{v}");
     assert!(v["/training/alpha"]["rows"].as_u64().unwrap() > 0, "{v}");
     assert_eq!(v["properties"]["experiment"], "smoke", "{v}");
@@ -180,7 +183,7 @@ fn nfq_and_viz_reproduce_their_results_and_name_bad_inputs() {
         assert_eq!(std::fs::read(first.join(f)).unwrap(), std::fs::read(second.join(f)).unwrap(), "{f} differs");
     }
     let returns = |d: &Path| -> Vec<f64> {
-        pve::control::read_curves(&d.join("nfq/curves.parquet")).unwrap().iter().map(|r| r.result.ret).collect()
+        pve::stages::nfq::read_curves(&d.join("nfq/curves.parquet")).unwrap().iter().map(|r| r.result.ret).collect()
     };
     assert_eq!(returns(&first), returns(&second));
 

@@ -1,0 +1,80 @@
+//! A pipeline file (`pipelines/<name>.toml`, format in `schemas/pipeline.md`): one experiment
+//! and the settings of its stages; and running it make-style ([`runner`]).
+
+use std::path::Path;
+
+use anyhow::{Context, Result, bail};
+use serde::Deserialize;
+
+use crate::stage::Stage;
+use crate::stages::REGISTRY;
+use file::PipelineFile;
+
+pub mod code_hash;
+pub mod code_identity;
+pub mod file;
+pub mod runner;
+pub mod stamps;
+
+#[derive(Deserialize)]
+struct ExperimentSection {
+    experiment: Experiment,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Experiment {
+    name: String,
+}
+
+/// A loaded, validated pipeline: the experiment and its stages in dependency order.
+pub struct Pipeline {
+    pub experiment: String,
+    pub stages: Vec<Box<dyn Stage>>,
+}
+
+impl Pipeline {
+    pub fn load(path: &Path) -> Result<Pipeline> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("cannot read pipeline {}", path.display()))?;
+        Pipeline::parse(path, text).with_context(|| format!("in pipeline {}", path.display()))
+    }
+
+    fn parse(path: &Path, text: String) -> Result<Pipeline> {
+        let file = PipelineFile::parse(path, text)?;
+        let name = file.sections::<ExperimentSection>()?.experiment.name;
+        anyhow::ensure!(
+            !name.is_empty()
+                && name.chars().all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c))
+                && !name.starts_with('.'),
+            "experiment.name = '{name}': expected letters, digits, '-', '_' or '.' (it names a directory)"
+        );
+        let known: Vec<&str> =
+            std::iter::once("experiment").chain(REGISTRY.iter().flat_map(|(s, _)| s.iter().copied())).collect();
+        if let Some(key) = file.table.keys().find(|k| !known.contains(&k.as_str())) {
+            let at = file.line_of(key).map_or(String::new(), |l| format!(" (line {l})"));
+            bail!("unknown section `{key}`{at}: expected one of {}", known.join(", "));
+        }
+        let mut stages: Vec<Box<dyn Stage>> = Vec::new();
+        for (_, build) in REGISTRY {
+            stages.extend(build(&file)?);
+        }
+        for s in &stages {
+            for input in s.inputs() {
+                anyhow::ensure!(
+                    stages.iter().any(|t| t.name() == *input),
+                    "stage {} reads {input}, which this pipeline does not have",
+                    s.name()
+                );
+            }
+        }
+        Ok(Pipeline { experiment: name, stages })
+    }
+
+    /// The stage called `name`.
+    pub fn stage(&self, name: &str) -> Result<&dyn Stage> {
+        self.stages.iter().find(|s| s.name() == name).map(|s| s.as_ref()).with_context(|| {
+            let names: Vec<_> = self.stages.iter().map(|s| s.name()).collect();
+            format!("unknown stage '{name}': expected one of {}", names.join(", "))
+        })
+    }
+}

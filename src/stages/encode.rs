@@ -1,0 +1,271 @@
+//! `pve encode`: episodes -> position/velocity states, one Parquet row per frame, with the
+//! rewards, actions and every true-state column copied along so other learners need only
+//! the table. Besides the trained encoder, the untrained one (the same initialisation the
+//! training started from: the paper's baseline) is encoded too.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{Context, Result, ensure};
+use arrow_array::{Array, ArrayRef, Float32Array, Float64Array, RecordBatch, UInt32Array};
+use candle_core::{DType, Device, Tensor};
+use sha2::{Digest, Sha256};
+
+use crate::data::dataset::Dataset;
+use crate::data::episode::Episode;
+use crate::data::task::Task;
+use crate::model::encoder::{Encoder, EncoderShape};
+use crate::pipeline::file::PipelineFile;
+use crate::stage::{Ctx, Stage, Summary};
+
+/// The splits and encoders `encode/` holds: `<encoder>_<split>.parquet`.
+pub const ENCODERS: [&str; 2] = ["trained", "random"];
+pub const SPLITS: [&str; 2] = ["train", "test"];
+const BATCH: usize = 256;
+
+/// Encoded frames of one split, column-major.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Encoded {
+    pub k: usize,
+    pub episode: Vec<u32>,
+    pub step: Vec<u32>,
+    /// n x k position states.
+    pub p: Vec<f32>,
+    /// n x k velocity states; NaN (null in the file) at the first step of an episode.
+    pub v: Vec<f32>,
+    pub reward: Vec<f64>,
+    /// Named f64 columns: action_i, the task's probe targets, qpos_i, qvel_i.
+    pub columns: Vec<(String, Vec<f64>)>,
+}
+
+impl Encoded {
+    pub fn len(&self) -> usize {
+        self.episode.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.episode.is_empty()
+    }
+    pub fn column(&self, name: &str) -> Option<&[f64]> {
+        self.columns.iter().find(|(n, _)| n == name).map(|(_, v)| v.as_slice())
+    }
+}
+
+/// Encodes episodes with `enc`; velocities are alpha (s_p(t) - s_p(t-1)).
+pub fn encode_episodes(enc: &Encoder, alpha: f64, task: Task, episodes: &[Episode]) -> Result<Encoded> {
+    let k = enc.shape.state_dim;
+    let mut out = Encoded { k, ..Default::default() };
+    let mut cols: BTreeMap<usize, (String, Vec<f64>)> = BTreeMap::new();
+    let mut names: Vec<String> = Vec::new();
+    if let Some(e) = episodes.first() {
+        names.extend((0..e.action_dim).map(|i| format!("action_{i}")));
+        names.extend(task.target_names().iter().map(|s| s.to_string()));
+        names.extend((0..e.nq).map(|i| format!("qpos_{i}")));
+        names.extend((0..e.nv).map(|i| format!("qvel_{i}")));
+        for (i, n) in names.iter().enumerate() {
+            cols.insert(i, (n.clone(), Vec::new()));
+        }
+    }
+    for ep in episodes {
+        ensure!(
+            ep.size == enc.shape.image_size,
+            "episode {} has {} px frames, the model expects {} px",
+            ep.id,
+            ep.size,
+            enc.shape.image_size
+        );
+        let sp = encode_frames(enc, ep)?;
+        for t in 0..ep.steps {
+            out.episode.push(ep.id);
+            out.step.push(t as u32);
+            out.p.extend_from_slice(&sp[t * k..(t + 1) * k]);
+            for d in 0..k {
+                out.v.push(if t == 0 {
+                    f32::NAN
+                } else {
+                    (alpha * (sp[t * k + d] - sp[(t - 1) * k + d]) as f64) as f32
+                });
+            }
+            out.reward.push(ep.rewards[t]);
+            let row = ep.action(t).iter().chain(ep.target(t)).chain(ep.qpos(t)).chain(ep.qvel(t));
+            for (i, v) in row.enumerate() {
+                cols.get_mut(&i).unwrap().1.push(*v);
+            }
+        }
+    }
+    out.columns = cols.into_values().collect();
+    Ok(out)
+}
+
+fn encode_frames(enc: &Encoder, ep: &Episode) -> Result<Vec<f32>> {
+    let frame = ep.size * ep.size * 3;
+    let mut out = Vec::with_capacity(ep.steps * enc.shape.state_dim);
+    for start in (0..ep.steps).step_by(BATCH) {
+        let n = BATCH.min(ep.steps - start);
+        let px: Vec<f32> =
+            ep.images[start * frame..(start + n) * frame].iter().map(|&p| p as f32 * (1.0 / 255.0)).collect();
+        let x = Tensor::from_vec(px, (n, ep.size, ep.size, 3), &Device::Cpu)?;
+        out.extend(enc.forward(&x)?.detach().to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?);
+    }
+    Ok(out)
+}
+
+/// Writes one split as Parquet: episode, step, p_0.., v_0.. (null at step 0), reward, then
+/// the named columns; `metadata` goes into the file's key-value metadata.
+pub fn write(path: &Path, e: &Encoded, metadata: &[(String, String)]) -> Result<()> {
+    let n = e.len();
+    let mut cols: Vec<(String, ArrayRef)> = vec![
+        ("episode".into(), Arc::new(UInt32Array::from(e.episode.clone()))),
+        ("step".into(), Arc::new(UInt32Array::from(e.step.clone()))),
+    ];
+    for d in 0..e.k {
+        cols.push((format!("p_{d}"), Arc::new(Float32Array::from_iter_values((0..n).map(|i| e.p[i * e.k + d])))));
+    }
+    for d in 0..e.k {
+        let v = (0..n).map(|i| e.v[i * e.k + d]).map(|x| if x.is_nan() { None } else { Some(x) });
+        cols.push((format!("v_{d}"), Arc::new(v.collect::<Float32Array>())));
+    }
+    cols.push(("reward".into(), Arc::new(Float64Array::from(e.reward.clone()))));
+    for (name, v) in &e.columns {
+        cols.push((name.clone(), Arc::new(Float64Array::from(v.clone()))));
+    }
+    crate::io::parquet::write_parquet(path, &RecordBatch::try_from_iter(cols)?, metadata)
+}
+
+/// Reads a split written by [`write`].
+pub fn read(path: &Path) -> Result<Encoded> {
+    use arrow_array::cast::AsArray;
+    use arrow_array::types::{Float32Type, Float64Type, UInt32Type};
+    let ctx = || format!("{}: not a pve encode table", path.display());
+    let file = std::fs::File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
+    let reader =
+        parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file).with_context(ctx)?.build()?;
+    let batches: Vec<RecordBatch> = reader.collect::<Result<_, _>>().with_context(ctx)?;
+    let batch = arrow_select::concat::concat_batches(&batches.first().with_context(ctx)?.schema(), &batches)?;
+    let schema = batch.schema();
+    let col = |name: &str| batch.column_by_name(name).with_context(|| format!("{}: column '{name}' missing", ctx()));
+    fn typed<'a, T: arrow_array::types::ArrowPrimitiveType>(
+        a: &'a ArrayRef,
+        name: &str,
+    ) -> Result<&'a arrow_array::PrimitiveArray<T>> {
+        a.as_primitive_opt::<T>()
+            .with_context(|| format!("column '{name}' has type {}, expected {}", a.data_type(), T::DATA_TYPE))
+    }
+    let k = schema.fields().iter().filter(|f| f.name().starts_with("p_")).count();
+    let mut e = Encoded {
+        k,
+        episode: typed::<UInt32Type>(col("episode")?, "episode")?.values().to_vec(),
+        step: typed::<UInt32Type>(col("step")?, "step")?.values().to_vec(),
+        reward: typed::<Float64Type>(col("reward")?, "reward")?.values().to_vec(),
+        ..Default::default()
+    };
+    let n = e.episode.len();
+    e.p = vec![0.0; n * k];
+    e.v = vec![0.0; n * k];
+    for d in 0..k {
+        let p = typed::<Float32Type>(col(&format!("p_{d}"))?, "p")?;
+        let v = typed::<Float32Type>(col(&format!("v_{d}"))?, "v")?;
+        for i in 0..n {
+            e.p[i * k + d] = p.value(i);
+            e.v[i * k + d] = if v.is_null(i) { f32::NAN } else { v.value(i) };
+        }
+    }
+    let fixed = 3 + 2 * k; // episode, step, p_*, v_*, reward
+    for f in schema.fields().iter().skip(fixed) {
+        e.columns.push((f.name().clone(), typed::<Float64Type>(col(f.name())?, f.name())?.values().to_vec()));
+    }
+    Ok(e)
+}
+
+/// The `pve` key-value metadata of an encode table (encoder, split, model_sha256, ...).
+pub fn read_metadata(path: &Path) -> Result<serde_json::Value> {
+    let file = std::fs::File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
+    let builder = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
+        .with_context(|| format!("{}: not a Parquet file", path.display()))?;
+    let kv = builder.metadata().file_metadata().key_value_metadata().cloned().unwrap_or_default();
+    let text = kv
+        .iter()
+        .find(|k| k.key == "pve")
+        .and_then(|k| k.value.clone())
+        .with_context(|| format!("{}: no 'pve' metadata: not written by pve encode", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{}: 'pve' metadata is not JSON", path.display()))
+}
+
+pub struct EncodeReport {
+    pub frames: usize,
+    pub seconds: f64,
+}
+
+/// `pve encode`: writes `{trained,random}_{train,test}.parquet` into `out`.
+pub fn encode(model_dir: &Path, train_dir: &Path, test_dir: &Path, out: &Path) -> Result<EncodeReport> {
+    let start = Instant::now();
+    let model_path = model_dir.join(crate::stages::train::outputs::MODEL);
+    let (trained, meta) = Encoder::load(&model_path, &Device::Cpu)?;
+    let alpha: f64 = meta.get("alpha").and_then(|a| a.parse().ok()).context("model metadata lacks 'alpha'")?;
+    let seed: u64 = meta.get("seed").and_then(|a| a.parse().ok()).context("model metadata lacks 'seed'")?;
+    let random = Encoder::new(EncoderShape { ..trained.shape }, seed, DType::F32, &Device::Cpu)?;
+    let model_hash = format!("{:x}", Sha256::digest(std::fs::read(&model_path)?));
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let mut frames = 0;
+    for (split, dir) in SPLITS.iter().zip([train_dir, test_dir]) {
+        let ds = Dataset::open(dir)?;
+        let task = ds.info.collect.task;
+        let episodes = ds.read_all()?;
+        for (name, enc) in ENCODERS.iter().zip([&trained, &random]) {
+            let e =
+                encode_episodes(enc, alpha, task, &episodes).with_context(|| format!("encoding {}", dir.display()))?;
+            frames += e.len();
+            let metadata =
+                vec![
+                ("pve".to_string(), serde_json::json!({
+                    "encoder": name,
+                    "split": split,
+                    "model_sha256": model_hash,
+                    "alpha": alpha,
+                    "state_dim": enc.shape.state_dim,
+                    "task": task,
+                    "camera": ds.info.collect.camera,
+                    "collect": ds.info.collect,
+                    "train_record": meta.get("record").and_then(|r| serde_json::from_str::<serde_json::Value>(r).ok()),
+                    "versions": crate::versions(),
+                }).to_string()),
+            ];
+            write(&out.join(format!("{name}_{split}.parquet")), &e, &metadata)?;
+        }
+    }
+    Ok(EncodeReport { frames, seconds: start.elapsed().as_secs_f64() })
+}
+
+// ---------------------------------------------------------------------------------------
+// The stage
+
+/// Encode has no settings of its own: it follows the model and the datasets.
+pub const SECTIONS: &[&str] = &["encode"];
+
+/// `encode`: the model (`train`) and both splits in, the four state tables out.
+pub struct Encode;
+
+pub fn from_pipeline(_file: &PipelineFile) -> Result<Vec<Box<dyn Stage>>> {
+    Ok(vec![Box::new(Encode)])
+}
+
+impl Stage for Encode {
+    fn name(&self) -> &str {
+        "encode"
+    }
+    fn inputs(&self) -> &'static [&'static str] {
+        &["train", "collect_train", "collect_test"]
+    }
+    fn config(&self) -> serde_json::Value {
+        serde_json::json!({})
+    }
+    fn code_hash(&self) -> &'static str {
+        crate::pipeline::code_hash::of(module_path!())
+    }
+    fn run(&self, ctx: &Ctx) -> Result<Summary> {
+        let (model, train, test) = (ctx.input("train")?, ctx.input("collect_train")?, ctx.input("collect_test")?);
+        let r = encode(model, train, test, &ctx.out)?;
+        Ok(Summary::line(format!("{} frames, {:.0} frames/s", r.frames, r.frames as f64 / r.seconds.max(1e-9))))
+    }
+}

@@ -1,0 +1,371 @@
+//! Neural fitted Q-iteration (Riedmiller 2005), as the paper uses it ("Enabling Reinforcement
+//! Learning"), readable top to bottom:
+//!
+//! - the Q-network is fully connected, 2 hidden layers of 250 sigmoid units, with one linear
+//!   output per discrete action (one forward pass scores every action);
+//! - rewards are rescaled to be non-positive (`reward - 1` per control step, so 0 is the best a
+//!   step can do) and nothing is discounted (`discount = 1`): Q(s, a) estimates the sum of the
+//!   rescaled rewards still to come in the episode, and the last transition of an episode is
+//!   terminal (its target is its own reward). The state holds no time, so near the horizon
+//!   this is an approximation any undiscounted NFQ on a fixed horizon makes;
+//! - growing batch: every epoch collects episodes with the greedy policy plus epsilon-random
+//!   exploration, adds their transitions to one batch, then runs `iterations` Q-iterations
+//!   (targets from the current network, then `fit_epochs` full-batch Rprop epochs, warm-started
+//!   from the current weights), then evaluates the greedy policy. The paper's "We trained it two
+//!   times for 30 episodes after each training epoch" is read as 2 Q-iterations of 30 Rprop
+//!   epochs each (both configurable).
+//!
+//! Targets are clamped to [-H, 0], with H the largest undiscounted return magnitude of an
+//! episode (the rescaled rewards are in [-1, 0] per control step), and the network fits Q / H,
+//! so its outputs stay in a sigmoid network's comfortable range.
+
+use anyhow::{Result, ensure};
+use candle_core::{Device, Tensor, Var};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+/// A control problem with discrete actions, seen through some state representation.
+pub trait Env {
+    fn state_dim(&self) -> usize;
+    fn n_actions(&self) -> usize;
+    /// Decisions per episode.
+    fn horizon(&self) -> usize;
+    /// Largest magnitude of an episode's rescaled return (the clamp and scale H).
+    fn max_cost(&self) -> f64;
+    /// Starts an episode from the task's control start; returns the first state.
+    fn reset(&mut self) -> Result<Vec<f32>>;
+    /// Applies a discrete action for one decision.
+    fn step(&mut self, action: usize) -> Result<Outcome>;
+}
+
+/// What one decision led to.
+#[derive(Clone, Debug)]
+pub struct Outcome {
+    pub state: Vec<f32>,
+    /// The task's own reward summed over the decision's control steps (what curves report).
+    pub reward: f64,
+    /// The rescaled, non-positive reward the Q-function learns (sum of `reward - 1`).
+    pub rescaled: f64,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct Transition {
+    pub state: Vec<f32>,
+    pub action: usize,
+    pub rescaled: f64,
+    pub next: Vec<f32>,
+    pub terminal: bool,
+}
+
+/// The `[nfq]` pipeline section: the experiment and NFQ's own settings.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct NfqConfig {
+    /// Base seed; trial i uses seed + i for every state source (same seeds across sources).
+    pub seed: u64,
+    /// Independent trials per state source (the paper: 50).
+    pub trials: usize,
+    pub epochs: usize,
+    /// State sources: "trained" (the PVE), "random" (the untrained PVE), "true_state".
+    pub sources: Vec<String>,
+    /// Control steps per episode (default: the task's control horizon).
+    pub horizon: Option<usize>,
+    /// Control steps an action is held (default: the task's, 4 or 6 as in the paper).
+    pub action_repeat: Option<usize>,
+    pub hidden: usize,
+    pub layers: usize,
+    /// Q-iterations after each epoch's episodes (the paper: "two times").
+    pub iterations: usize,
+    /// Full-batch Rprop epochs per Q-iteration (the paper: "30").
+    pub fit_epochs: usize,
+    /// Exploration episodes collected per epoch.
+    pub episodes_per_epoch: usize,
+    /// Probability of a uniformly random action in exploration episodes.
+    pub epsilon: f64,
+    /// 1 = no discounting (the paper); kept as an option.
+    pub discount: f64,
+}
+
+impl Default for NfqConfig {
+    fn default() -> Self {
+        NfqConfig {
+            seed: 0,
+            trials: 5,
+            epochs: 50,
+            sources: SOURCES.iter().map(|s| s.to_string()).collect(),
+            horizon: None,
+            action_repeat: None,
+            hidden: 250,
+            layers: 2,
+            iterations: 2,
+            fit_epochs: 30,
+            episodes_per_epoch: 1,
+            epsilon: 0.1,
+            discount: 1.0,
+        }
+    }
+}
+
+/// The state sources the nfq stage knows.
+pub const SOURCES: [&str; 3] = ["trained", "random", "true_state"];
+
+impl NfqConfig {
+    /// Fills task defaults, so stamps and artifacts record the values used.
+    pub fn resolve(mut self, task: crate::data::task::Task) -> NfqConfig {
+        self.horizon.get_or_insert(task.control_horizon());
+        self.action_repeat.get_or_insert(task.action_repeat());
+        self
+    }
+
+    /// Decisions per episode and control steps per decision (task defaults where unset).
+    pub fn decisions(&self, task: crate::data::task::Task) -> (usize, usize) {
+        let repeat = self.action_repeat.unwrap_or(task.action_repeat());
+        (self.horizon.unwrap_or(task.control_horizon()) / repeat, repeat)
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        ensure!(self.trials >= 1 && self.epochs >= 1, "nfq.trials and nfq.epochs must be at least 1");
+        ensure!(!self.sources.is_empty(), "nfq.sources is empty: expected some of {}", SOURCES.join(", "));
+        for (i, s) in self.sources.iter().enumerate() {
+            ensure!(
+                SOURCES.contains(&s.as_str()),
+                "nfq.sources: unknown source '{s}', expected one of {}",
+                SOURCES.join(", ")
+            );
+            ensure!(!self.sources[..i].contains(s), "nfq.sources: '{s}' is listed twice");
+        }
+        ensure!(self.action_repeat != Some(0), "nfq.action_repeat must be at least 1");
+        if let (Some(h), Some(r)) = (self.horizon, self.action_repeat) {
+            ensure!(h >= r, "nfq.horizon ({h}) must be at least nfq.action_repeat ({r})");
+        }
+        ensure!(self.hidden >= 1 && self.layers >= 1, "nfq.hidden and nfq.layers must be at least 1");
+        ensure!(self.iterations >= 1 && self.fit_epochs >= 1, "nfq.iterations and nfq.fit_epochs must be at least 1");
+        ensure!(self.episodes_per_epoch >= 1, "nfq.episodes_per_epoch must be at least 1");
+        ensure!((0.0..=1.0).contains(&self.epsilon), "nfq.epsilon = {}: expected 0 to 1", self.epsilon);
+        ensure!(self.discount > 0.0 && self.discount <= 1.0, "nfq.discount = {}: expected (0, 1]", self.discount);
+        Ok(())
+    }
+}
+
+// ---------------------------------------------------------------------------------------
+// The Q-network
+
+/// Fully connected, sigmoid hidden layers, one linear output per action. Weights are
+/// `in x out` so a batch is `x W + b`.
+pub struct QNet {
+    pub params: Vec<(String, Var)>,
+    pub scale: f64,
+    layers: usize,
+}
+
+impl QNet {
+    /// PyTorch-style uniform initialisation from a seeded stream.
+    pub fn new(d_in: usize, hidden: usize, layers: usize, n_actions: usize, scale: f64, seed: u64) -> Result<QNet> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut params = Vec::new();
+        let mut fan_in = d_in;
+        for (l, fan_out) in (0..layers).map(|_| hidden).chain([n_actions]).enumerate() {
+            let bound = 1.0 / (fan_in as f32).sqrt();
+            let w: Vec<f32> = (0..fan_in * fan_out).map(|_| rng.random_range(-bound..bound)).collect();
+            let b: Vec<f32> = (0..fan_out).map(|_| rng.random_range(-bound..bound)).collect();
+            params.push((
+                format!("l{l}.weight"),
+                Var::from_tensor(&Tensor::from_vec(w, (fan_in, fan_out), &Device::Cpu)?)?,
+            ));
+            params.push((format!("l{l}.bias"), Var::from_tensor(&Tensor::from_vec(b, fan_out, &Device::Cpu)?)?));
+            fan_in = fan_out;
+        }
+        Ok(QNet { params, scale, layers })
+    }
+
+    /// Network outputs (Q / scale), n x actions.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mut h = x.clone();
+        for l in 0..=self.layers {
+            h = h.matmul(self.params[2 * l].1.as_tensor())?.broadcast_add(self.params[2 * l + 1].1.as_tensor())?;
+            if l < self.layers {
+                h = (h.neg()?.exp()? + 1.0)?.recip()?; // sigmoid
+            }
+        }
+        Ok(h)
+    }
+
+    /// Q-values (in rescaled-return units) of `n` states, row-major n x actions.
+    pub fn q_values(&self, states: &[f32], d: usize) -> Result<Vec<f32>> {
+        let n = states.len() / d;
+        let out = self.forward(&Tensor::from_slice(states, (n, d), &Device::Cpu)?)?;
+        Ok(out.flatten_all()?.to_vec1::<f32>()?.into_iter().map(|q| q * self.scale as f32).collect())
+    }
+
+    pub fn greedy(&self, state: &[f32]) -> Result<usize> {
+        Ok(argmax(&self.q_values(state, state.len())?))
+    }
+}
+
+pub fn argmax(q: &[f32]) -> usize {
+    // Ties go to the first action, so a policy is a pure function of the weights.
+    q.iter().enumerate().fold(0, |best, (i, &v)| if v > q[best] { i } else { best })
+}
+
+/// NFQ's targets: rescaled reward plus the discounted best next Q-value (none after a terminal
+/// transition), clamped to [-max_cost, 0], where every return lies.
+pub fn targets(q: &QNet, batch: &[Transition], discount: f64, max_cost: f64) -> Result<Vec<f64>> {
+    if batch.is_empty() {
+        return Ok(Vec::new());
+    }
+    let d = batch[0].next.len();
+    let next: Vec<f32> = batch.iter().flat_map(|t| t.next.iter().copied()).collect();
+    let qn = q.q_values(&next, d)?;
+    let a = qn.len() / batch.len();
+    Ok(batch
+        .iter()
+        .enumerate()
+        .map(|(i, t)| {
+            let future = if t.terminal { 0.0 } else { qn[i * a..(i + 1) * a].iter().copied().fold(f32::MIN, f32::max) };
+            (t.rescaled + discount * future as f64).clamp(-max_cost, 0.0)
+        })
+        .collect())
+}
+
+/// Full-batch iRprop- (Igel & Huesken 2000) on the squared error of Q(s, a) / scale against
+/// target / scale; the step sizes restart at every fit, the weights do not (warm start).
+pub fn fit(q: &QNet, batch: &[Transition], targets: &[f64], epochs: usize) -> Result<f64> {
+    const UP: f32 = 1.2;
+    const DOWN: f32 = 0.5;
+    const STEP0: f32 = 0.01;
+    const STEP_MIN: f32 = 1e-6;
+    const STEP_MAX: f32 = 1.0;
+    let n = batch.len();
+    let d = batch[0].state.len();
+    let dev = Device::Cpu;
+    let x = Tensor::from_vec(batch.iter().flat_map(|t| t.state.iter().copied()).collect(), (n, d), &dev)?;
+    let n_actions = q.params.last().unwrap().1.dim(0)?;
+    let mut mask = vec![0f32; n * n_actions];
+    let mut y = vec![0f32; n * n_actions];
+    for (i, t) in batch.iter().enumerate() {
+        mask[i * n_actions + t.action] = 1.0;
+        y[i * n_actions + t.action] = (targets[i] / q.scale) as f32;
+    }
+    let mask = Tensor::from_vec(mask, (n, n_actions), &dev)?;
+    let y = Tensor::from_vec(y, (n, n_actions), &dev)?;
+    let mut weights: Vec<Vec<f32>> = q
+        .params
+        .iter()
+        .map(|(_, v)| v.as_tensor().flatten_all()?.to_vec1::<f32>())
+        .collect::<candle_core::Result<_>>()?;
+    let mut step: Vec<Vec<f32>> = weights.iter().map(|w| vec![STEP0; w.len()]).collect();
+    let mut prev: Vec<Vec<f32>> = weights.iter().map(|w| vec![0.0; w.len()]).collect();
+    let mut loss_value = 0.0;
+    for _ in 0..epochs {
+        let err = ((q.forward(&x)? - &y)? * &mask)?;
+        let loss = (err.sqr()?.sum_all()? / n as f64)?;
+        loss_value = loss.to_scalar::<f32>()? as f64;
+        let grads = loss.backward()?;
+        for (i, (_, var)) in q.params.iter().enumerate() {
+            let Some(g) = grads.get(var) else { continue };
+            let g = g.flatten_all()?.to_vec1::<f32>()?;
+            let (w, s, p) = (&mut weights[i], &mut step[i], &mut prev[i]);
+            for j in 0..w.len() {
+                let mut gj = g[j];
+                let sign = gj * p[j];
+                if sign > 0.0 {
+                    s[j] = (s[j] * UP).min(STEP_MAX);
+                } else if sign < 0.0 {
+                    s[j] = (s[j] * DOWN).max(STEP_MIN);
+                    gj = 0.0;
+                }
+                if gj > 0.0 {
+                    w[j] -= s[j];
+                } else if gj < 0.0 {
+                    w[j] += s[j];
+                }
+                p[j] = gj;
+            }
+            var.set(&Tensor::from_slice(w, var.shape(), &dev)?)?;
+        }
+    }
+    Ok(loss_value)
+}
+
+// ---------------------------------------------------------------------------------------
+// One trial: growing-batch NFQ with an evaluation per epoch
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct EpochResult {
+    pub epoch: usize,
+    /// The greedy policy's return (the task's own reward, summed over control steps).
+    pub ret: f64,
+    /// Decisions the evaluation episode took.
+    pub steps: usize,
+    /// Transitions in the batch after this epoch.
+    pub transitions: usize,
+    /// Fit loss of the last Q-iteration (normalised units).
+    pub loss: f64,
+    /// Wall time since the trial began, and the part of it spent fitting (targets + Rprop);
+    /// the rest is running episodes (simulation, rendering, encoding, greedy actions).
+    pub seconds: f64,
+    pub fit_seconds: f64,
+}
+
+/// Runs one episode; with `epsilon` > 0 some actions are random. Returns the transitions and
+/// the episode's return.
+pub fn episode(env: &mut dyn Env, q: &QNet, epsilon: f64, rng: &mut ChaCha8Rng) -> Result<(Vec<Transition>, f64)> {
+    let mut s = env.reset()?;
+    let mut out = Vec::with_capacity(env.horizon());
+    let mut ret = 0.0;
+    for t in 0..env.horizon() {
+        let a = if epsilon > 0.0 && rng.random::<f64>() < epsilon {
+            rng.random_range(0..env.n_actions())
+        } else {
+            q.greedy(&s)?
+        };
+        let o = env.step(a)?;
+        ret += o.reward;
+        let terminal = t + 1 == env.horizon();
+        out.push(Transition { state: s, action: a, rescaled: o.rescaled, next: o.state.clone(), terminal });
+        s = o.state;
+    }
+    Ok((out, ret))
+}
+
+/// One NFQ trial of `epochs` epochs; `on_epoch` sees each result as it is made (progress).
+pub fn run_trial(
+    env: &mut dyn Env,
+    cfg: &NfqConfig,
+    seed: u64,
+    on_epoch: &mut dyn FnMut(&EpochResult),
+) -> Result<(QNet, Vec<EpochResult>)> {
+    let q = QNet::new(env.state_dim(), cfg.hidden, cfg.layers, env.n_actions(), env.max_cost(), seed)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream(1); // exploration draws, apart from the initialisation stream
+    let mut batch: Vec<Transition> = Vec::new();
+    let mut results = Vec::with_capacity(cfg.epochs);
+    let start = std::time::Instant::now();
+    let mut fit_seconds = 0.0;
+    for epoch in 0..cfg.epochs {
+        for _ in 0..cfg.episodes_per_epoch {
+            batch.extend(episode(env, &q, cfg.epsilon, &mut rng)?.0);
+        }
+        let mut loss = 0.0;
+        let fit_start = std::time::Instant::now();
+        for _ in 0..cfg.iterations {
+            let t = targets(&q, &batch, cfg.discount, env.max_cost())?;
+            loss = fit(&q, &batch, &t, cfg.fit_epochs)?;
+        }
+        fit_seconds += fit_start.elapsed().as_secs_f64();
+        let (eval, ret) = episode(env, &q, 0.0, &mut rng)?;
+        let r = EpochResult {
+            epoch,
+            ret,
+            steps: eval.len(),
+            transitions: batch.len(),
+            loss,
+            seconds: start.elapsed().as_secs_f64(),
+            fit_seconds,
+        };
+        on_epoch(&r);
+        results.push(r);
+    }
+    Ok((q, results))
+}

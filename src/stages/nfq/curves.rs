@@ -1,0 +1,241 @@
+//! NFQ's learning curves: the rows of `curves.parquet`, their per-epoch statistics over trials,
+//! the summary table and the figure.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use anyhow::{Context, Result, ensure};
+use arrow_array::{ArrayRef, Float64Array, RecordBatch, StringArray, UInt32Array};
+
+use crate::data::task::Task;
+use crate::stages::nfq::algorithm::{EpochResult, NfqConfig};
+
+use crate::stats::{mean, stderr};
+
+pub const CURVES: &str = "curves.parquet";
+pub const CURVES_PNG: &str = "curves.png";
+pub const SUMMARY: &str = "summary.md";
+pub const EPOCHS: &str = "epochs.parquet";
+pub const QNETS: &str = "q_networks.safetensors";
+
+/// One row of `curves.parquet`.
+#[derive(Clone, Debug)]
+pub struct CurveRow {
+    pub source: String,
+    pub trial: usize,
+    pub result: EpochResult,
+}
+
+/// Per source: the mean curve's final level and when it got within 90% of the true state's.
+#[derive(Clone, Debug)]
+pub struct SourceSummary {
+    pub source: String,
+    /// Mean over trials of the return averaged over the last `FINAL_EPOCHS` epochs.
+    pub final_mean: f64,
+    pub final_stderr: f64,
+    pub best_mean: f64,
+    /// First epoch whose mean return reached 90% of the true-state final level.
+    pub reaches_90: Option<usize>,
+    pub seconds_per_epoch: f64,
+    /// Share of the wall time spent fitting the Q-network.
+    pub fit_share: f64,
+}
+
+/// Epochs averaged for a curve's final level.
+pub const FINAL_EPOCHS: usize = 5;
+
+/// Per source and epoch: the returns of every trial.
+pub fn per_epoch(rows: &[CurveRow], source: &str, epochs: usize) -> Vec<Vec<f64>> {
+    let mut out = vec![Vec::new(); epochs];
+    for r in rows.iter().filter(|r| r.source == source) {
+        out[r.result.epoch].push(r.result.ret);
+    }
+    out
+}
+
+/// A curve's summary over trials at one epoch.
+pub struct EpochStats {
+    pub trials: usize,
+    pub mean: f64,
+    pub stderr: f64,
+    pub min: f64,
+    pub max: f64,
+}
+
+/// Per source (in `cfg.sources` order) and epoch: mean, standard error, min and max over trials.
+pub fn epoch_stats(rows: &[CurveRow], cfg: &NfqConfig) -> Vec<(String, Vec<EpochStats>)> {
+    let stats = |v: Vec<f64>| EpochStats {
+        trials: v.len(),
+        mean: mean(&v),
+        stderr: stderr(&v),
+        min: v.iter().copied().fold(f64::INFINITY, f64::min),
+        max: v.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+    };
+    cfg.sources.iter().map(|s| (s.clone(), per_epoch(rows, s, cfg.epochs).into_iter().map(stats).collect())).collect()
+}
+
+pub fn summarise(rows: &[CurveRow], cfg: &NfqConfig) -> Vec<SourceSummary> {
+    let last = FINAL_EPOCHS.min(cfg.epochs);
+    let finals = |source: &str| -> Vec<f64> {
+        (0..cfg.trials)
+            .map(|t| {
+                let r: Vec<f64> = rows
+                    .iter()
+                    .filter(|r| r.source == source && r.trial == t && r.result.epoch + last >= cfg.epochs)
+                    .map(|r| r.result.ret)
+                    .collect();
+                mean(&r)
+            })
+            .collect()
+    };
+    let true_final = cfg.sources.iter().any(|s| s == "true_state").then(|| mean(&finals("true_state")));
+    cfg.sources
+        .iter()
+        .map(|s| {
+            let curve: Vec<f64> = per_epoch(rows, s, cfg.epochs).iter().map(|v| mean(v)).collect();
+            let f = finals(s);
+            let last: Vec<&EpochResult> =
+                rows.iter().filter(|r| &r.source == s && r.result.epoch + 1 == cfg.epochs).map(|r| &r.result).collect();
+            let secs: Vec<f64> = last.iter().map(|r| r.seconds).collect();
+            let fit: f64 = last.iter().map(|r| r.fit_seconds).sum();
+            SourceSummary {
+                source: s.clone(),
+                final_mean: mean(&f),
+                final_stderr: stderr(&f),
+                best_mean: curve.iter().copied().fold(f64::MIN, f64::max),
+                reaches_90: true_final.filter(|t| *t > 0.0).and_then(|t| curve.iter().position(|&m| m >= 0.9 * t)),
+                seconds_per_epoch: mean(&secs) / cfg.epochs as f64,
+                fit_share: fit / secs.iter().sum::<f64>().max(1e-12),
+            }
+        })
+        .collect()
+}
+
+pub fn report_markdown(task: Task, camera: &str, cfg: &NfqConfig, summary: &[SourceSummary]) -> String {
+    let (decisions, repeat) = cfg.decisions(task);
+    let h = decisions * repeat;
+    let mut s = format!(
+        "# NFQ on {task} ({camera} camera)\n\n{} trials x {} epochs per source; greedy return = sum of the task's \
+         reward over {h} control steps (best possible {h}); final = mean of the last {} epochs.\n\n\
+         | source | final return (mean ± s.e.) | best epoch mean | first epoch >= 90% of true-state final | s/epoch | s/trial | fitting |\n\
+         |---|---|---|---|---|---|---|\n",
+        cfg.trials,
+        cfg.epochs,
+        FINAL_EPOCHS.min(cfg.epochs)
+    );
+    for r in summary {
+        let reach = r.reaches_90.map_or("never".to_string(), |e| e.to_string());
+        s += &format!(
+            "| {} | {:.2} ± {:.2} | {:.2} | {} | {:.2} | {:.1} | {:.0}% |\n",
+            r.source,
+            r.final_mean,
+            r.final_stderr,
+            r.best_mean,
+            reach,
+            r.seconds_per_epoch,
+            r.seconds_per_epoch * cfg.epochs as f64,
+            100.0 * r.fit_share
+        );
+    }
+    s
+}
+
+pub fn write_curves(path: &Path, rows: &[CurveRow], metadata: &[(String, String)]) -> Result<()> {
+    let cols: Vec<(&str, ArrayRef)> = vec![
+        ("source", Arc::new(StringArray::from_iter_values(rows.iter().map(|r| r.source.as_str())))),
+        ("trial", Arc::new(UInt32Array::from_iter_values(rows.iter().map(|r| r.trial as u32)))),
+        ("epoch", Arc::new(UInt32Array::from_iter_values(rows.iter().map(|r| r.result.epoch as u32)))),
+        ("return", Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.result.ret)))),
+        ("steps", Arc::new(UInt32Array::from_iter_values(rows.iter().map(|r| r.result.steps as u32)))),
+        ("transitions", Arc::new(UInt32Array::from_iter_values(rows.iter().map(|r| r.result.transitions as u32)))),
+        ("fit_loss", Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.result.loss)))),
+        ("seconds", Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.result.seconds)))),
+        ("fit_seconds", Arc::new(Float64Array::from_iter_values(rows.iter().map(|r| r.result.fit_seconds)))),
+    ];
+    crate::io::parquet::write_parquet(path, &RecordBatch::try_from_iter(cols)?, metadata)
+}
+
+/// `epochs.parquet`: [`epoch_stats`] as a table.
+pub fn write_epochs(path: &Path, rows: &[CurveRow], cfg: &NfqConfig, metadata: &[(String, String)]) -> Result<()> {
+    let stats = epoch_stats(rows, cfg);
+    let flat: Vec<(&str, usize, &EpochStats)> =
+        stats.iter().flat_map(|(s, v)| v.iter().enumerate().map(move |(e, x)| (s.as_str(), e, x))).collect();
+    let f64s = |f: &dyn Fn(&EpochStats) -> f64| -> ArrayRef {
+        Arc::new(Float64Array::from_iter_values(flat.iter().map(|o| f(o.2))))
+    };
+    let cols: Vec<(&str, ArrayRef)> = vec![
+        ("source", Arc::new(StringArray::from_iter_values(flat.iter().map(|o| o.0)))),
+        ("epoch", Arc::new(UInt32Array::from_iter_values(flat.iter().map(|o| o.1 as u32)))),
+        ("trials", Arc::new(UInt32Array::from_iter_values(flat.iter().map(|o| o.2.trials as u32)))),
+        ("mean", f64s(&|x| x.mean)),
+        ("stderr", f64s(&|x| x.stderr)),
+        ("min", f64s(&|x| x.min)),
+        ("max", f64s(&|x| x.max)),
+    ];
+    crate::io::parquet::write_parquet(path, &RecordBatch::try_from_iter(cols)?, metadata)
+}
+
+/// Reads `curves.parquet` back (viz logs it; tests check it).
+pub fn read_curves(path: &Path) -> Result<Vec<CurveRow>> {
+    use arrow_array::cast::AsArray;
+    use arrow_array::types::{Float64Type, UInt32Type};
+    let ctx = || format!("{}: not a pve nfq curve table", path.display());
+    let file = std::fs::File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
+    let reader =
+        parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file).with_context(ctx)?.build()?;
+    let mut rows = Vec::new();
+    for b in reader {
+        let b = b.with_context(ctx)?;
+        let col = |n: &str| b.column_by_name(n).with_context(|| format!("{}: column '{n}' missing", ctx()));
+        let u = |n: &str| -> Result<Vec<u32>> {
+            Ok(col(n)?
+                .as_primitive_opt::<UInt32Type>()
+                .with_context(|| format!("{}: '{n}' is not uint32", ctx()))?
+                .values()
+                .to_vec())
+        };
+        let f = |n: &str| -> Result<Vec<f64>> {
+            Ok(col(n)?
+                .as_primitive_opt::<Float64Type>()
+                .with_context(|| format!("{}: '{n}' is not float64", ctx()))?
+                .values()
+                .to_vec())
+        };
+        let source =
+            col("source")?.as_string_opt::<i32>().with_context(|| format!("{}: 'source' is not a string", ctx()))?;
+        let (trial, epoch, steps, transitions) = (u("trial")?, u("epoch")?, u("steps")?, u("transitions")?);
+        let (ret, loss, seconds, fit_seconds) = (f("return")?, f("fit_loss")?, f("seconds")?, f("fit_seconds")?);
+        for i in 0..b.num_rows() {
+            rows.push(CurveRow {
+                source: source.value(i).to_string(),
+                trial: trial[i] as usize,
+                result: EpochResult {
+                    epoch: epoch[i] as usize,
+                    ret: ret[i],
+                    steps: steps[i] as usize,
+                    transitions: transitions[i] as usize,
+                    loss: loss[i],
+                    seconds: seconds[i],
+                    fit_seconds: fit_seconds[i],
+                },
+            });
+        }
+    }
+    ensure!(!rows.is_empty(), "{}: no rows", path.display());
+    Ok(rows)
+}
+
+/// The paper's learning-curve figure: mean, standard-error band and min-max band per source.
+pub fn plot_curves(path: &Path, title: &str, rows: &[CurveRow], cfg: &NfqConfig) -> Result<()> {
+    let bands: Vec<crate::io::plot::Band> = epoch_stats(rows, cfg)
+        .into_iter()
+        .map(|(s, v)| crate::io::plot::Band {
+            name: s.replace('_', " "),
+            x: (0..v.len()).map(|e| e as f64).collect(),
+            mean: v.iter().map(|x| x.mean).collect(),
+            inner: v.iter().map(|x| (x.mean - x.stderr, x.mean + x.stderr)).collect(),
+            outer: v.iter().map(|x| (x.min, x.max)).collect(),
+        })
+        .collect();
+    crate::io::plot::bands(path, title, "epoch", "greedy return", &bands)
+}

@@ -1,0 +1,125 @@
+//! The task under control from one state source: the simulator stepped with NFQ's discrete
+//! actions, each observation rendered and encoded (or the true state), standardised.
+
+use anyhow::{Result, bail};
+use candle_core::{DType, Device, Tensor};
+
+use crate::data::sim::Simulator;
+use crate::data::task::Task;
+use crate::model::encoder::Encoder;
+use crate::stages::nfq::algorithm::{Env, NfqConfig, Outcome};
+
+/// How an environment turns the simulator's state into NFQ's input.
+pub enum View<'a> {
+    Encoder { enc: &'a Encoder, alpha: f64 },
+    TrueState,
+}
+
+/// A task under control from one state source.
+pub struct TaskEnv<'a> {
+    pub sim: &'a mut Simulator,
+    pub view: View<'a>,
+    task: Task,
+    actions: Vec<Vec<f64>>,
+    repeat: usize,
+    decisions: usize,
+    mean: Vec<f32>,
+    std: Vec<f32>,
+    prev_sp: Vec<f32>,
+    frames: Vec<u8>,
+}
+
+impl<'a> TaskEnv<'a> {
+    /// `stats`: per-dimension mean and std of the source's states (standardisation).
+    pub fn new(sim: &'a mut Simulator, view: View<'a>, cfg: &NfqConfig, stats: (Vec<f32>, Vec<f32>)) -> TaskEnv<'a> {
+        let task = sim.task();
+        let (decisions, repeat) = cfg.decisions(task);
+        TaskEnv {
+            sim,
+            view,
+            task,
+            actions: task.discrete_actions(),
+            repeat,
+            decisions,
+            mean: stats.0,
+            std: stats.1,
+            prev_sp: Vec::new(),
+            frames: Vec::new(),
+        }
+    }
+
+    /// Encodes the frames in `self.frames` (one or two) to position states.
+    fn encode(&mut self) -> Result<Vec<f32>> {
+        let View::Encoder { enc, .. } = self.view else { bail!("not an encoder view") };
+        let s = enc.shape.image_size;
+        let n = self.frames.len() / (s * s * 3);
+        let px: Vec<f32> = self.frames.iter().map(|&p| p as f32 * (1.0 / 255.0)).collect();
+        self.frames.clear();
+        let x = Tensor::from_vec(px, (n, s, s, 3), &Device::Cpu)?;
+        Ok(enc.forward(&x)?.detach().to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?)
+    }
+
+    fn standardise(&self, mut s: Vec<f32>) -> Vec<f32> {
+        for (i, v) in s.iter_mut().enumerate() {
+            *v = (*v - self.mean[i]) / self.std[i];
+        }
+        s
+    }
+}
+
+impl Env for TaskEnv<'_> {
+    fn state_dim(&self) -> usize {
+        self.mean.len()
+    }
+    fn n_actions(&self) -> usize {
+        self.actions.len()
+    }
+    fn horizon(&self) -> usize {
+        self.decisions
+    }
+    fn max_cost(&self) -> f64 {
+        (self.decisions * self.repeat) as f64
+    }
+
+    fn reset(&mut self) -> Result<Vec<f32>> {
+        let (qpos, qvel) = self.task.control_start();
+        self.sim.reset(&qpos, &qvel);
+        let state = match self.view {
+            View::TrueState => self.task.targets(self.sim.qpos(), self.sim.qvel()).iter().map(|&v| v as f32).collect(),
+            View::Encoder { .. } => {
+                self.sim.render_into(&mut self.frames)?;
+                let sp = self.encode()?;
+                let k = sp.len();
+                self.prev_sp = sp.clone();
+                [sp, vec![0.0; k]].concat()
+            }
+        };
+        Ok(self.standardise(state))
+    }
+
+    fn step(&mut self, action: usize) -> Result<Outcome> {
+        let mut reward = 0.0;
+        let render = matches!(self.view, View::Encoder { .. });
+        for i in 0..self.repeat {
+            self.sim.step(&self.actions[action]);
+            reward += self.task.reward(self.sim.qpos(), self.sim.qvel());
+            // Only the last two frames of the decision make its state.
+            if render && i + 2 >= self.repeat {
+                self.sim.render_into(&mut self.frames)?;
+            }
+        }
+        let state = match self.view {
+            View::TrueState => self.task.targets(self.sim.qpos(), self.sim.qvel()).iter().map(|&v| v as f32).collect(),
+            View::Encoder { alpha, .. } => {
+                let sp = self.encode()?;
+                let k = sp.len() / if self.repeat >= 2 { 2 } else { 1 };
+                let (prev, now) = if self.repeat >= 2 { sp.split_at(k) } else { (&self.prev_sp[..], &sp[..]) };
+                let sv: Vec<f32> = now.iter().zip(prev).map(|(a, b)| (alpha * (a - b) as f64) as f32).collect();
+                let now = now.to_vec();
+                self.prev_sp = now.clone();
+                [now, sv].concat()
+            }
+        };
+        Ok(Outcome { state: self.standardise(state), reward, rescaled: reward - self.repeat as f64 })
+    }
+}

@@ -1,0 +1,256 @@
+//! `pve nfq`: the paper's reinforcement-learning test of a representation. The MuJoCo task runs
+//! online; each observation is rendered and encoded by the PVE (state = [s_p; s_v], with
+//! s_v = alpha (s_p(t) - s_p(t-1)) from the current and the previous control step's frames),
+//! and NFQ ([`crate::stages::nfq::algorithm`]) learns to control the task from those states. The same code and
+//! seeds run three state sources: the trained PVE, the untrained PVE (the paper's baseline,
+//! the initialisation training started from) and the true simulator state (an upper bound).
+//!
+//! Every state dimension is standardised with the mean and std of that source's states over
+//! the training split (the encode stage's tables), so the Q-network sees comparable scales
+//! whatever the encoder's. An episode's first velocity state is 0: it starts at rest.
+
+use std::collections::HashMap;
+use std::path::Path;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::Instant;
+
+use anyhow::{Context, Result, ensure};
+use candle_core::{DType, Device};
+use sha2::{Digest, Sha256};
+
+use crate::data::sim::Simulator;
+use crate::data::task::Task;
+use crate::model::encoder::{Encoder, EncoderShape};
+use crate::pipeline::file::PipelineFile;
+use crate::stage::{Ctx, Stage, Summary};
+use crate::stages::encode;
+use algorithm::{EpochResult, NfqConfig};
+use curves::{plot_curves, report_markdown, summarise, write_curves, write_epochs};
+use serde::Deserialize;
+
+pub mod algorithm;
+pub mod curves;
+pub mod env;
+
+pub use curves::{CURVES, CURVES_PNG, CurveRow, EPOCHS, QNETS, SUMMARY, SourceSummary, read_curves};
+pub use env::{TaskEnv, View};
+
+/// Mean and std (floored) of each column of row-major `rows` with `d` columns, skipping rows
+/// with a NaN (the first velocity of every episode).
+pub fn column_stats(rows: &[f32], d: usize) -> (Vec<f32>, Vec<f32>) {
+    let valid = rows.chunks(d).filter(|r| r.iter().all(|v| v.is_finite()));
+    let (mean, var) = crate::stats::column_mean_var(valid, d);
+    (mean.iter().map(|&m| m as f32).collect(), var.iter().map(|&v| v.sqrt().max(1e-6) as f32).collect())
+}
+
+/// The states of a source over the training split, from the encode stage's tables.
+/// Checks that the table was encoded from this model (by its sha256) with k-dimensional states.
+fn source_stats(
+    encode_dir: &Path,
+    source: &str,
+    task: Task,
+    model_sha256: &str,
+    k: usize,
+) -> Result<(Vec<f32>, Vec<f32>)> {
+    let table = if source == "random" { "random_train.parquet" } else { "trained_train.parquet" };
+    let path = encode_dir.join(table);
+    let meta = encode::read_metadata(&path)?;
+    ensure!(
+        meta["model_sha256"].as_str() == Some(model_sha256),
+        "{} was encoded from another model (model_sha256 {}), not this one ({model_sha256}): rerun pve encode",
+        path.display(),
+        meta["model_sha256"]
+    );
+    let e = encode::read(&path)?;
+    ensure!(e.k == k, "{}: states have {} dimensions, the model {k}", path.display(), e.k);
+    if source == "true_state" {
+        let names = task.target_names();
+        let cols: Vec<&[f64]> = names
+            .iter()
+            .map(|n| e.column(n).with_context(|| format!("{}: column '{n}' missing", encode_dir.join(table).display())))
+            .collect::<Result<_>>()?;
+        let rows: Vec<f32> = (0..e.len()).flat_map(|i| cols.iter().map(move |c| c[i] as f32)).collect();
+        return Ok(column_stats(&rows, names.len()));
+    }
+    let rows: Vec<f32> =
+        (0..e.len()).flat_map(|i| [&e.p[i * e.k..(i + 1) * e.k], &e.v[i * e.k..(i + 1) * e.k]].concat()).collect();
+    Ok(column_stats(&rows, 2 * e.k))
+}
+
+pub struct NfqReport {
+    pub rows: Vec<CurveRow>,
+    pub summary: Vec<SourceSummary>,
+    pub markdown: String,
+    pub seconds: f64,
+}
+
+/// `pve nfq`: runs every (source, trial) on `workers` threads, each with its own renderer,
+/// and writes curves.parquet, curves.png, summary.md and q_networks.safetensors into `out`.
+pub fn nfq(
+    model_dir: &Path,
+    encode_dir: &Path,
+    out: &Path,
+    cfg: &NfqConfig,
+    workers: usize,
+    progress: bool,
+) -> Result<NfqReport> {
+    let start = Instant::now();
+    let model_path = model_dir.join(crate::stages::train::outputs::MODEL);
+    let (trained, meta) = Encoder::load(&model_path, &Device::Cpu)?;
+    let bad = |k: &str| format!("{}: metadata '{k}' missing or malformed", model_path.display());
+    let get = |k: &str| meta.get(k).with_context(|| bad(k));
+    let alpha: f64 = get("alpha")?.parse().with_context(|| bad("alpha"))?;
+    let seed: u64 = get("seed")?.parse().with_context(|| bad("seed"))?;
+    let task: Task = get("task")?.parse().with_context(|| bad("task"))?;
+    let record: serde_json::Value = serde_json::from_str(get("record")?).with_context(|| bad("record"))?;
+    let camera = record["data_collect"]["camera"].as_str().with_context(|| bad("record.data_collect.camera"))?;
+    let camera = task.camera(camera).with_context(|| bad("record.data_collect.camera"))?.to_string();
+    let random = Encoder::new(EncoderShape { ..trained.shape }, seed, DType::F32, &Device::Cpu)?;
+    let cfg = cfg.clone().resolve(task);
+    cfg.validate()?;
+    let model_hash = format!("{:x}", Sha256::digest(std::fs::read(&model_path)?));
+    let mut stats = HashMap::new();
+    for s in &cfg.sources {
+        stats.insert(s.clone(), source_stats(encode_dir, s, task, &model_hash, trained.shape.state_dim)?);
+    }
+    let jobs: Vec<(String, usize)> =
+        cfg.sources.iter().flat_map(|s| (0..cfg.trials).map(move |t| (s.clone(), t))).collect();
+    let bar = if progress {
+        let b = indicatif::ProgressBar::new((jobs.len() * cfg.epochs) as u64);
+        b.set_style(
+            indicatif::ProgressStyle::with_template("{spinner} nfq [{bar:30}] {pos}/{len} epochs eta {eta}")
+                .expect("valid template")
+                .progress_chars("=> "),
+        );
+        b
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    let next = AtomicUsize::new(0);
+    let results: Vec<Result<Vec<(usize, algorithm::QNet, Vec<EpochResult>)>>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..workers.clamp(1, jobs.len()))
+            .map(|_| {
+                scope.spawn(|| -> Result<Vec<(usize, algorithm::QNet, Vec<EpochResult>)>> {
+                    let mut sim = Simulator::with_camera(task, &camera, trained.shape.image_size)?;
+                    let mut done = Vec::new();
+                    loop {
+                        let j = next.fetch_add(1, Ordering::Relaxed);
+                        let Some((source, trial)) = jobs.get(j) else { return Ok(done) };
+                        let view = match source.as_str() {
+                            "trained" => View::Encoder { enc: &trained, alpha },
+                            "random" => View::Encoder { enc: &random, alpha },
+                            _ => View::TrueState,
+                        };
+                        let mut env = TaskEnv::new(&mut sim, view, &cfg, stats[source].clone());
+                        let r = algorithm::run_trial(&mut env, &cfg, cfg.seed + *trial as u64, &mut |_| bar.inc(1));
+                        let (q, r) = match r {
+                            Ok(x) => x,
+                            Err(e) => {
+                                next.store(jobs.len(), Ordering::Relaxed); // the other workers stop too
+                                return Err(e.context(format!("nfq trial {trial} on {source} states")));
+                            }
+                        };
+                        done.push((j, q, r));
+                    }
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().expect("nfq worker panicked")).collect()
+    });
+    bar.finish_and_clear();
+    let mut by_job: Vec<Option<(algorithm::QNet, Vec<EpochResult>)>> = (0..jobs.len()).map(|_| None).collect();
+    for r in results {
+        for (j, q, res) in r? {
+            by_job[j] = Some((q, res));
+        }
+    }
+    let mut rows = Vec::new();
+    let mut qnets = HashMap::new();
+    for ((source, trial), done) in jobs.iter().zip(by_job) {
+        let (q, res) = done.context("an nfq job did not run")?;
+        for (name, var) in &q.params {
+            qnets.insert(format!("{source}/trial{trial}/{name}"), var.as_tensor().clone());
+        }
+        rows.extend(res.into_iter().map(|result| CurveRow { source: source.clone(), trial: *trial, result }));
+    }
+    let summary = summarise(&rows, &cfg);
+    let markdown = report_markdown(task, &camera, &cfg, &summary);
+    let metadata = serde_json::json!({
+        "format": "pve-nfq/1",
+        "task": task,
+        "camera": camera,
+        "model_sha256": model_hash,
+        "alpha": alpha,
+        "config": cfg,
+        "q_network": "x W + b per layer, sigmoid hidden layers, one output per action; Q = output x scale",
+        "actions": task.discrete_actions(),
+        "versions": crate::versions(),
+    })
+    .to_string();
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    write_curves(&out.join(CURVES), &rows, &[("pve".into(), metadata.clone())])?;
+    write_epochs(&out.join(EPOCHS), &rows, &cfg, &[("pve".into(), metadata.clone())])?;
+    let mut qmeta = HashMap::from([("pve".to_string(), metadata)]);
+    let (decisions, repeat) = cfg.decisions(task);
+    qmeta.insert("scale".into(), (decisions * repeat).to_string());
+    crate::io::safetensors::save_safetensors(&out.join(QNETS), &qnets, qmeta)?;
+    plot_curves(&out.join(CURVES_PNG), &format!("NFQ on {task} ({camera} camera)"), &rows, &cfg)?;
+    crate::io::atomic::write_bytes(&out.join(SUMMARY), &markdown)?;
+    Ok(NfqReport { rows, summary, markdown, seconds: start.elapsed().as_secs_f64() })
+}
+
+// ---------------------------------------------------------------------------------------
+// The stage
+
+/// The pipeline sections nfq reads (`[collect]` for the task its defaults follow).
+pub const SECTIONS: &[&str] = &["nfq"];
+
+/// `nfq`: the model (`train`) and the state tables (`encode`, for the standardisation) in,
+/// learning curves and Q-networks out.
+pub struct Nfq {
+    pub cfg: NfqConfig,
+}
+
+#[derive(Deserialize)]
+struct Sections {
+    #[serde(default)]
+    nfq: NfqConfig,
+    collect: TaskOnly,
+}
+
+#[derive(Deserialize)]
+struct TaskOnly {
+    task: Task,
+}
+
+pub fn from_pipeline(file: &PipelineFile) -> Result<Vec<Box<dyn Stage>>> {
+    let s = file.sections::<Sections>()?;
+    let cfg = s.nfq.resolve(s.collect.task);
+    cfg.validate().context("invalid [nfq] settings")?;
+    Ok(vec![Box::new(Nfq { cfg })])
+}
+
+impl Stage for Nfq {
+    fn name(&self) -> &str {
+        "nfq"
+    }
+    fn inputs(&self) -> &'static [&'static str] {
+        &["train", "encode"]
+    }
+    fn config(&self) -> serde_json::Value {
+        serde_json::to_value(&self.cfg).expect("nfq config serialises")
+    }
+    fn code_hash(&self) -> &'static str {
+        crate::pipeline::code_hash::of(module_path!())
+    }
+    /// Curves and summary carry wall times; the Q-networks determine every return in them.
+    fn fingerprint_skips(&self) -> &'static [&'static str] {
+        &[CURVES, SUMMARY, CURVES_PNG]
+    }
+    fn run(&self, ctx: &Ctx) -> Result<Summary> {
+        let r = nfq(ctx.input("train")?, ctx.input("encode")?, &ctx.out, &self.cfg, ctx.workers, ctx.progress)?;
+        let line = r.summary.iter().map(|s| format!("{} {:.1}", s.source, s.final_mean)).collect::<Vec<_>>().join(", ")
+            + " (final greedy return)";
+        Ok(Summary { line, report: Some(r.markdown) })
+    }
+}

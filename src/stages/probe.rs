@@ -1,0 +1,425 @@
+//! `pve probe`: how much true position and velocity information the states hold (paper,
+//! "Regression to True Positions and Velocities", Table 1), plus the two metrics state-
+//! representation toolkits report: ground-truth correlation (GTC) and KNN-MSE.
+//!
+//! The regressor is the paper's: fully connected, 3 hidden layers of 256 ReLU units, Adam,
+//! MSE on targets normalised with training-split statistics, trained on the training split
+//! and tested on the separately collected test split. The paper trains "for 200 steps"; we
+//! read that as 200 epochs (passes over the training split) in mini-batches (`epochs`,
+//! `batch_size` are configurable, and recorded).
+
+use std::collections::BTreeMap;
+use std::fmt::Write;
+use std::path::Path;
+use std::sync::Arc;
+
+use anyhow::{Context, Result, ensure};
+use arrow_array::{ArrayRef, Float64Array, RecordBatch, StringArray, UInt64Array};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::data::task::Task;
+use crate::model::adam::MlpAdam;
+use crate::model::mlp::Mlp;
+use crate::pipeline::file::PipelineFile;
+use crate::stage::{Ctx, Stage, Summary};
+use crate::stages::encode::{self, Encoded};
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ProbeConfig {
+    pub seed: u64,
+    pub hidden: usize,
+    pub layers: usize,
+    pub epochs: usize,
+    pub batch_size: usize,
+    pub learning_rate: f64,
+    /// k of KNN-MSE.
+    pub knn_k: usize,
+}
+
+impl ProbeConfig {
+    pub fn validate(&self) -> Result<()> {
+        ensure!(self.hidden >= 1 && self.layers >= 1, "probe.hidden and probe.layers must be at least 1");
+        ensure!(self.epochs >= 1 && self.batch_size >= 1, "probe.epochs and probe.batch_size must be at least 1");
+        ensure!(self.learning_rate > 0.0 && self.learning_rate.is_finite(), "probe.learning_rate must be positive");
+        ensure!(self.knn_k >= 1, "probe.knn_k must be at least 1");
+        Ok(())
+    }
+}
+
+impl Default for ProbeConfig {
+    fn default() -> Self {
+        ProbeConfig { seed: 0, hidden: 256, layers: 3, epochs: 200, batch_size: 256, learning_rate: 1e-3, knn_k: 5 }
+    }
+}
+
+/// Column-wise mean and std (std floored so constant columns do not divide by zero).
+fn stats(x: &[f64], n: usize, d: usize) -> (Vec<f64>, Vec<f64>) {
+    let mut mean = vec![0.0; d];
+    let mut var = vec![0.0; d];
+    for r in 0..n {
+        for c in 0..d {
+            mean[c] += x[r * d + c] / n as f64;
+        }
+    }
+    for r in 0..n {
+        for c in 0..d {
+            var[c] += (x[r * d + c] - mean[c]).powi(2) / n as f64;
+        }
+    }
+    (mean, var.into_iter().map(|v| v.sqrt().max(1e-8)).collect())
+}
+
+fn normalise(x: &[f64], d: usize, (mean, std): &(Vec<f64>, Vec<f64>)) -> Vec<f64> {
+    x.chunks(d).flat_map(|r| r.iter().enumerate().map(|(c, v)| (v - mean[c]) / std[c]).collect::<Vec<_>>()).collect()
+}
+
+/// An MLP regressor trained with Adam on MSE; returns test predictions (n_test x d_out).
+/// Single-threaded (see [`crate::model::mlp`]), so the probe fits its representations side by side.
+pub fn regress(
+    cfg: &ProbeConfig,
+    x_train: &[f64],
+    y_train: &[f64],
+    x_test: &[f64],
+    d_in: usize,
+    d_out: usize,
+) -> Result<Vec<f64>> {
+    let n = x_train.len() / d_in;
+    ensure!(n >= 2, "probe needs at least 2 training samples");
+    ensure!(!x_test.is_empty(), "probe needs at least 1 test sample");
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+    let sizes: Vec<usize> = [d_in].into_iter().chain((0..cfg.layers).map(|_| cfg.hidden)).chain([d_out]).collect();
+    let mut net = Mlp::new(&sizes, &mut rng);
+    let mut adam = MlpAdam::new(&net, cfg.learning_rate);
+    let to_f32 = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+    let (x_train, y_train) = (to_f32(x_train), to_f32(y_train));
+    let mut order: Vec<usize> = (0..n).collect();
+    let bs = cfg.batch_size.min(n).max(1);
+    let (mut xb, mut yb) = (Vec::with_capacity(bs * d_in), Vec::with_capacity(bs * d_out));
+    for epoch in 0..cfg.epochs {
+        for i in (1..n).rev() {
+            order.swap(i, rng.random_range(0..=i));
+        }
+        for chunk in order.chunks(bs) {
+            xb.clear();
+            yb.clear();
+            for &r in chunk {
+                xb.extend_from_slice(&x_train[r * d_in..(r + 1) * d_in]);
+                yb.extend_from_slice(&y_train[r * d_out..(r + 1) * d_out]);
+            }
+            let (loss, grads) = net.mse_gradient(&xb, &yb, chunk.len());
+            ensure!(loss.is_finite(), "probe regressor: the training loss became {loss} in epoch {epoch}");
+            adam.step(&mut net, &grads);
+        }
+    }
+    let pred = net.forward(&to_f32(x_test), x_test.len() / d_in);
+    Ok(pred.into_iter().map(f64::from).collect())
+}
+
+/// Per target: mean squared error of predictions (both n x d).
+pub fn mse(pred: &[f64], y: &[f64], d: usize) -> Vec<f64> {
+    let n = y.len() / d;
+    (0..d).map(|c| (0..n).map(|r| (pred[r * d + c] - y[r * d + c]).powi(2)).sum::<f64>() / n as f64).collect()
+}
+
+fn pearson(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len() as f64;
+    let (ma, mb) = (a.iter().sum::<f64>() / n, b.iter().sum::<f64>() / n);
+    let (mut sab, mut saa, mut sbb) = (0.0, 0.0, 0.0);
+    for (x, y) in a.iter().zip(b) {
+        sab += (x - ma) * (y - mb);
+        saa += (x - ma).powi(2);
+        sbb += (y - mb).powi(2);
+    }
+    if saa == 0.0 || sbb == 0.0 { 0.0 } else { sab / (saa * sbb).sqrt() }
+}
+
+/// Ground-truth correlation: per true dimension, the largest |Pearson r| with any learned
+/// dimension. `s` is n x ds learned states, `y` n x dy true states.
+pub fn gtc(s: &[f64], ds: usize, y: &[f64], dy: usize) -> Vec<f64> {
+    let col = |m: &[f64], d: usize, c: usize| m.chunks(d).map(|r| r[c]).collect::<Vec<_>>();
+    (0..dy).map(|j| (0..ds).map(|i| pearson(&col(s, ds, i), &col(y, dy, j)).abs()).fold(0.0, f64::max)).collect()
+}
+
+/// KNN-MSE: the mean, over samples, of the squared distance in true state `y` between a
+/// sample and each of its `k` nearest neighbours (Euclidean, in learned state `s`), the
+/// sample itself excluded. [`probe_states`] passes states and true states normalised with
+/// training-split statistics, so the alpha-scaled velocity dimensions do not dominate.
+pub fn knn_mse(s: &[f64], ds: usize, y: &[f64], dy: usize, k: usize) -> f64 {
+    let n = s.len() / ds;
+    let k = k.min(n.saturating_sub(1));
+    if k == 0 {
+        return f64::NAN;
+    }
+    let mut total = 0.0;
+    let mut dist: Vec<(f64, usize)> = Vec::with_capacity(n);
+    for i in 0..n {
+        dist.clear();
+        for j in 0..n {
+            if j != i {
+                let d: f64 = (0..ds).map(|c| (s[i * ds + c] - s[j * ds + c]).powi(2)).sum();
+                dist.push((d, j));
+            }
+        }
+        dist.select_nth_unstable_by(k - 1, |a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        for &(_, j) in &dist[..k] {
+            total += (0..dy).map(|c| (y[i * dy + c] - y[j * dy + c]).powi(2)).sum::<f64>() / k as f64;
+        }
+    }
+    total / n as f64
+}
+
+/// Rows usable for probing: those with a velocity (every step but an episode's first).
+/// Returns (states n x 2k, true targets n x t).
+fn rows(e: &Encoded, targets: &[String]) -> Result<(Vec<f64>, Vec<f64>)> {
+    let cols: Vec<&[f64]> = targets
+        .iter()
+        .map(|t| e.column(t).with_context(|| format!("encode table lacks column '{t}'")))
+        .collect::<Result<_>>()?;
+    let (mut s, mut y) = (Vec::new(), Vec::new());
+    for i in 0..e.len() {
+        if e.step[i] == 0 {
+            continue;
+        }
+        s.extend(e.p[i * e.k..(i + 1) * e.k].iter().chain(&e.v[i * e.k..(i + 1) * e.k]).map(|&v| v as f64));
+        y.extend(cols.iter().map(|c| c[i]));
+    }
+    Ok((s, y))
+}
+
+/// One probed representation's results.
+#[derive(Clone, Debug)]
+pub struct ProbeResult {
+    pub encoder: String,
+    pub mse: Vec<f64>,
+    pub gtc: Vec<f64>,
+    pub knn_mse: f64,
+}
+
+/// Probes one representation: regression test MSE, GTC and KNN-MSE on the test split.
+pub fn probe_states(
+    cfg: &ProbeConfig,
+    name: &str,
+    s_tr: &[f64],
+    y_tr: &[f64],
+    s_te: &[f64],
+    y_te: &[f64],
+    ds: usize,
+    dy: usize,
+) -> Result<ProbeResult> {
+    let (sx, sy) = (stats(s_tr, s_tr.len() / ds, ds), stats(y_tr, y_tr.len() / dy, dy));
+    let (xn_tr, xn_te) = (normalise(s_tr, ds, &sx), normalise(s_te, ds, &sx));
+    let (yn_tr, yn_te) = (normalise(y_tr, dy, &sy), normalise(y_te, dy, &sy));
+    let pred = regress(cfg, &xn_tr, &yn_tr, &xn_te, ds, dy)?;
+    Ok(ProbeResult {
+        encoder: name.into(),
+        mse: mse(&pred, &yn_te, dy),
+        gtc: gtc(s_te, ds, y_te, dy),
+        knn_mse: knn_mse(&xn_te, ds, &yn_te, dy, cfg.knn_k),
+    })
+}
+
+/// The paper's Table 1 test MSE for a target, as a reference figure in reports.
+pub fn paper_mse(task: Task, camera: &str, target: &str) -> Option<f64> {
+    let v = match (task, camera, target) {
+        (Task::Pendulum, _, "cos_theta") => 0.0003,
+        (Task::Pendulum, _, "sin_theta") => 0.0002,
+        (Task::Pendulum, _, "theta_dot") => 0.0003,
+        (Task::Cartpole, "moving", t) => match t {
+            "x" => 0.0007,
+            "cos_theta" => 0.0013,
+            "sin_theta" => 0.0012,
+            "x_dot" => 0.0069,
+            "theta_dot" => 0.0110,
+            _ => return None,
+        },
+        (Task::Cartpole, "static", t) => match t {
+            "x" => 0.0015,
+            "cos_theta" => 0.0021,
+            "sin_theta" => 0.0033,
+            "x_dot" => 0.0198,
+            "theta_dot" => 0.0264,
+            _ => return None,
+        },
+        (Task::BallInCup, _, t) => match t {
+            "cup_x" => 0.0622,
+            "cup_z" => 0.0645,
+            "ball_x" => 0.0187,
+            "ball_z" => 0.0294,
+            "cup_x_dot" => 0.6654,
+            "cup_z_dot" => 0.6372,
+            "ball_x_dot" => 0.1535,
+            "ball_z_dot" => 0.2359,
+            _ => return None,
+        },
+        _ => return None,
+    };
+    Some(v)
+}
+
+pub struct ProbeReport {
+    pub results: Vec<ProbeResult>,
+    pub targets: Vec<String>,
+    pub markdown: String,
+}
+
+/// `pve probe`: reads `encode/` tables, writes `metrics.parquet` and `report.md` into `out`.
+pub fn probe(encode_dir: &Path, out: &Path, cfg: &ProbeConfig) -> Result<ProbeReport> {
+    cfg.validate()?;
+    let meta = encode::read_metadata(&encode_dir.join("trained_train.parquet"))?;
+    // All four tables must come from one encode run (one model).
+    for name in encode::ENCODERS {
+        for split in encode::SPLITS {
+            let path = encode_dir.join(format!("{name}_{split}.parquet"));
+            let m = encode::read_metadata(&path)?;
+            ensure!(
+                m["model_sha256"] == meta["model_sha256"] && m["task"] == meta["task"],
+                "{} was encoded with another model than trained_train.parquet: rerun encode",
+                path.display()
+            );
+        }
+    }
+    let task: Task = serde_json::from_value(meta["task"].clone()).context("encode metadata lacks the task")?;
+    let camera = meta["camera"].as_str().unwrap_or_default().to_string();
+    let targets: Vec<String> = task.target_names().iter().map(|s| s.to_string()).collect();
+    let dy = targets.len();
+    // Per representation: (name, states train, targets train, states test, targets test, dim).
+    let mut inputs = Vec::new();
+    for name in encode::ENCODERS {
+        let tr = encode::read(&encode_dir.join(format!("{name}_train.parquet")))?;
+        let te = encode::read(&encode_dir.join(format!("{name}_test.parquet")))?;
+        let (s_tr, y_tr) = rows(&tr, &targets)?;
+        let (s_te, y_te) = rows(&te, &targets)?;
+        inputs.push((name.to_string(), s_tr, y_tr, s_te, y_te, 2 * tr.k));
+    }
+    // The sanity row: the true state itself as the representation (should be near zero).
+    let (_, _, y_tr, _, y_te, _) = inputs.first().context("no encoded tables")?;
+    let (y_tr, y_te) = (y_tr.clone(), y_te.clone());
+    inputs.push(("true_state".into(), y_tr.clone(), y_tr, y_te.clone(), y_te, dy));
+    // Each regressor runs on one thread of its own (results do not depend on scheduling).
+    let results: Vec<ProbeResult> = std::thread::scope(|scope| {
+        let handles: Vec<_> = inputs
+            .iter()
+            .map(|(name, s_tr, y_tr, s_te, y_te, ds)| {
+                scope.spawn(move || probe_states(cfg, name, s_tr, y_tr, s_te, y_te, *ds, dy))
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().expect("probe thread panicked")).collect::<Result<_>>()
+    })?;
+
+    std::fs::create_dir_all(out)?;
+    let mut rows_: Vec<(String, String, f64, String)> = Vec::new();
+    for r in &results {
+        for (j, t) in targets.iter().enumerate() {
+            rows_.push((t.clone(), "test_mse".into(), r.mse[j], r.encoder.clone()));
+            rows_.push((t.clone(), "gtc".into(), r.gtc[j], r.encoder.clone()));
+        }
+        rows_.push(("all".into(), "gtc_mean".into(), r.gtc.iter().sum::<f64>() / dy as f64, r.encoder.clone()));
+        rows_.push(("all".into(), "knn_mse".into(), r.knn_mse, r.encoder.clone()));
+    }
+    let col = |f: &dyn Fn(&(String, String, f64, String)) -> String| -> ArrayRef {
+        Arc::new(StringArray::from_iter_values(rows_.iter().map(f)))
+    };
+    let batch = RecordBatch::try_from_iter([
+        ("target", col(&|r| r.0.clone())),
+        ("metric", col(&|r| r.1.clone())),
+        ("value", Arc::new(Float64Array::from_iter_values(rows_.iter().map(|r| r.2))) as ArrayRef),
+        ("encoder", col(&|r| r.3.clone())),
+        ("seed", Arc::new(UInt64Array::from_iter_values(rows_.iter().map(|_| cfg.seed))) as ArrayRef),
+    ])?;
+    let provenance = serde_json::json!({ "probe": cfg, "encode": meta, "versions": crate::versions() }).to_string();
+    crate::io::parquet::write_parquet(&out.join("metrics.parquet"), &batch, &[("pve".into(), provenance)])?;
+    let markdown = report(task, &camera, &targets, &results, cfg);
+    crate::io::atomic::write_bytes(&out.join("report.md"), &markdown)?;
+    Ok(ProbeReport { results, targets, markdown })
+}
+
+fn report(task: Task, camera: &str, targets: &[String], results: &[ProbeResult], cfg: &ProbeConfig) -> String {
+    let by: BTreeMap<&str, &ProbeResult> = results.iter().map(|r| (r.encoder.as_str(), r)).collect();
+    let mut s = String::new();
+    let _ = writeln!(s, "# Probe: {task} ({camera})\n");
+    let _ = writeln!(
+        s,
+        "Test MSE of an MLP ({} x {} ReLU, Adam, {} epochs, batch {}) from the state [s_p; s_v] to each normalised target, trained on the training split, tested on the test split; GTC = max |Pearson r| with any state dimension.\n",
+        cfg.layers, cfg.hidden, cfg.epochs, cfg.batch_size
+    );
+    let _ =
+        writeln!(s, "| target | trained MSE | random MSE | true-state MSE | paper MSE | trained GTC | random GTC |");
+    let _ = writeln!(s, "| --- | --- | --- | --- | --- | --- | --- |");
+    for (j, t) in targets.iter().enumerate() {
+        let paper = paper_mse(task, camera, t).map_or("—".to_string(), |v| format!("{v:.4}"));
+        let _ = writeln!(
+            s,
+            "| {t} | {:.4} | {:.4} | {:.4} | {paper} | {:.3} | {:.3} |",
+            by["trained"].mse[j],
+            by["random"].mse[j],
+            by["true_state"].mse[j],
+            by["trained"].gtc[j],
+            by["random"].gtc[j]
+        );
+    }
+    let mean = |r: &ProbeResult| r.gtc.iter().sum::<f64>() / r.gtc.len() as f64;
+    let _ = writeln!(
+        s,
+        "\nMean GTC: trained {:.3}, random {:.3}. KNN-MSE (k = {}, normalised true state): trained {:.4}, random {:.4}, true state {:.4}.",
+        mean(by["trained"]),
+        mean(by["random"]),
+        cfg.knn_k,
+        by["trained"].knn_mse,
+        by["random"].knn_mse,
+        by["true_state"].knn_mse
+    );
+    s
+}
+
+// ---------------------------------------------------------------------------------------
+// The stage
+
+/// The pipeline sections probe reads.
+pub const SECTIONS: &[&str] = &["probe"];
+
+/// `probe`: the state tables (`encode`) in, Table 1's metrics out.
+pub struct Probe {
+    pub cfg: ProbeConfig,
+}
+
+#[derive(Deserialize)]
+struct Sections {
+    #[serde(default)]
+    probe: ProbeConfig,
+}
+
+pub fn from_pipeline(file: &PipelineFile) -> Result<Vec<Box<dyn Stage>>> {
+    let cfg = file.sections::<Sections>()?.probe;
+    cfg.validate().context("invalid [probe] settings")?;
+    Ok(vec![Box::new(Probe { cfg })])
+}
+
+impl Stage for Probe {
+    fn name(&self) -> &str {
+        "probe"
+    }
+    fn inputs(&self) -> &'static [&'static str] {
+        &["encode"]
+    }
+    fn config(&self) -> serde_json::Value {
+        serde_json::to_value(&self.cfg).expect("probe config serialises")
+    }
+    fn code_hash(&self) -> &'static str {
+        crate::pipeline::code_hash::of(module_path!())
+    }
+    fn run(&self, ctx: &Ctx) -> Result<Summary> {
+        let r = probe(ctx.input("encode")?, &ctx.out, &self.cfg)?;
+        let mean =
+            |name: &str| r.results.iter().find(|x| x.encoder == name).map_or(f64::NAN, |x| crate::stats::mean(&x.mse));
+        let line = format!(
+            "mean test MSE: trained {:.4}, random {:.4}, true state {:.4}",
+            mean("trained"),
+            mean("random"),
+            mean("true_state")
+        );
+        Ok(Summary { line, report: Some(r.markdown) })
+    }
+}
