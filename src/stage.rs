@@ -1,5 +1,6 @@
 //! What a pipeline stage is: the [`Stage`] trait, what it runs with ([`Ctx`]), what it reports
-//! ([`Summary`]), and how its output directory comes into being ([`commit`]). `pve <stage>` runs
+//! ([`Summary`]), how its output directory comes into being ([`commit`]), and the pipeline file
+//! it reads its settings from ([`PipelineFile`]). `pve <stage>` runs
 //! a stage on the directories named on the command line, `pve run` on those of the pipeline
 //! file; both go through [`commit`]. The stages themselves are in [`crate::stages`].
 //!
@@ -9,6 +10,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, ensure};
+use serde::de::DeserializeOwned;
 
 /// One stage of a pipeline.
 pub trait Stage: Send + Sync {
@@ -161,5 +163,136 @@ impl Summary {
     /// A summary of one line and no report.
     pub fn line(line: String) -> Summary {
         Summary { line, report: None }
+    }
+}
+
+/// A pipeline file as read: each stage deserialises the sections it uses from it.
+pub struct PipelineFile {
+    pub path: PathBuf,
+    pub text: String,
+    pub(crate) table: toml::Table,
+}
+
+impl PipelineFile {
+    pub fn parse(path: &Path, text: String) -> Result<PipelineFile> {
+        // toml's errors carry the line, column and key ("unknown field", "missing field",
+        // "invalid type"), with the offending line quoted.
+        let table: toml::Table = toml::from_str(&text).map_err(|e| anyhow::anyhow!("{e}"))?;
+        Ok(PipelineFile { path: path.to_path_buf(), text, table })
+    }
+
+    /// The sections a stage reads, as a struct with one field per section (the others are
+    /// ignored): deserialised from the whole text, so errors keep their line numbers.
+    pub fn sections<T: DeserializeOwned>(&self) -> Result<T> {
+        toml::from_str(&self.text).map_err(|e| anyhow::anyhow!("{e}"))
+    }
+
+    /// Whether the file has a top-level section (or key) `name`.
+    pub fn has(&self, name: &str) -> bool {
+        self.table.contains_key(name)
+    }
+
+    /// The line (1-based) where a top-level key or section starts, for messages.
+    pub(crate) fn line_of(&self, key: &str) -> Option<usize> {
+        self.text
+            .lines()
+            .position(|l| {
+                let l = l.trim_start();
+                l.strip_prefix('[').unwrap_or(l).trim_start().starts_with(key)
+            })
+            .map(|i| i + 1)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Writes `a.txt`, or fails after writing it; resumable when its work directory holds a
+    /// `checkpoint` file.
+    struct Toy {
+        fail: bool,
+    }
+
+    impl Stage for Toy {
+        fn name(&self) -> &str {
+            "toy"
+        }
+        fn inputs(&self) -> &'static [&'static str] {
+            &[]
+        }
+        fn config(&self) -> serde_json::Value {
+            serde_json::json!({})
+        }
+        fn code_hash(&self) -> &'static str {
+            "toy"
+        }
+        fn can_resume(&self, ctx: &Ctx) -> bool {
+            ctx.out.join("checkpoint").exists()
+        }
+        fn run(&self, ctx: &Ctx) -> Result<Summary> {
+            std::fs::write(ctx.out.join("a.txt"), if ctx.resume { "resumed" } else { "fresh" })?;
+            ensure!(!self.fail, "toy failed");
+            Ok(Summary::line("done".into()))
+        }
+    }
+
+    fn ctx(out: &Path) -> Ctx {
+        Ctx {
+            inputs: BTreeMap::new(),
+            fingerprints: BTreeMap::new(),
+            out: out.to_path_buf(),
+            experiment: "x".into(),
+            resume: false,
+            progress: false,
+            workers: 1,
+        }
+    }
+
+    #[test]
+    fn output_appears_only_when_complete() {
+        let tmp = tempfile::tempdir().unwrap();
+        let out = tmp.path().join("out");
+        let err = commit(&Toy { fail: true }, ctx(&out), Existing::Refuse, Resume::Auto).unwrap_err();
+        assert_eq!(err.to_string(), "toy failed");
+        assert!(!out.exists() && !work_dir(&out).exists(), "a failed run leaves nothing behind");
+
+        commit(&Toy { fail: false }, ctx(&out), Existing::Refuse, Resume::Auto).unwrap();
+        assert_eq!(std::fs::read_to_string(out.join("a.txt")).unwrap(), "fresh");
+        assert!(!work_dir(&out).exists());
+
+        let err = commit(&Toy { fail: false }, ctx(&out), Existing::Refuse, Resume::Auto).unwrap_err();
+        assert!(err.to_string().contains("exists"), "{err}");
+        // Replacing keeps the old output until the new one is complete.
+        std::fs::write(out.join("old.txt"), "old").unwrap();
+        commit(&Toy { fail: true }, ctx(&out), Existing::Replace, Resume::Auto).unwrap_err();
+        assert!(out.join("old.txt").exists(), "a failed rerun must not touch the last output");
+        commit(&Toy { fail: false }, ctx(&out), Existing::Replace, Resume::Auto).unwrap();
+        assert!(!out.join("old.txt").exists() && out.join("a.txt").exists());
+    }
+
+    #[test]
+    fn an_interrupted_run_is_resumed_where_the_stage_can() {
+        let tmp = tempfile::tempdir().unwrap();
+        let out = tmp.path().join("out");
+        let err = commit(&Toy { fail: false }, ctx(&out), Existing::Refuse, Resume::Required).unwrap_err();
+        assert!(err.to_string().contains("--resume"), "{err}");
+
+        // What an interrupted run leaves: a work directory with a checkpoint.
+        std::fs::create_dir_all(work_dir(&out)).unwrap();
+        std::fs::write(work_dir(&out).join("checkpoint"), "").unwrap();
+        // A failure keeps a resumable work directory.
+        commit(&Toy { fail: true }, ctx(&out), Existing::Refuse, Resume::Auto).unwrap_err();
+        assert!(work_dir(&out).join("checkpoint").exists());
+        commit(&Toy { fail: false }, ctx(&out), Existing::Refuse, Resume::Required).unwrap();
+        assert_eq!(std::fs::read_to_string(out.join("a.txt")).unwrap(), "resumed");
+
+        // Never: the leftover is removed and the run starts afresh.
+        let out2 = tmp.path().join("out2");
+        std::fs::create_dir_all(work_dir(&out2)).unwrap();
+        std::fs::write(work_dir(&out2).join("checkpoint"), "").unwrap();
+        commit(&Toy { fail: false }, ctx(&out2), Existing::Refuse, Resume::Never).unwrap();
+        assert_eq!(std::fs::read_to_string(out2.join("a.txt")).unwrap(), "fresh");
+        assert!(!out2.join("checkpoint").exists());
     }
 }

@@ -61,6 +61,13 @@ pub fn velocity(sp: &Tensor, alpha: f64) -> Result<Tensor> {
     diff(sp)? * alpha
 }
 
+/// The same `alpha (s_p(t) - s_p(t-1))` for one frame's position state and the previous one,
+/// on the f32 values that the encode tables and NFQ's states hold (the difference in f32, the
+/// scaling in f64, rounded once).
+pub fn velocity_of(now: &[f32], prev: &[f32], alpha: f64) -> Vec<f32> {
+    now.iter().zip(prev).map(|(a, b)| (alpha * (a - b) as f64) as f32).collect()
+}
+
 pub fn acceleration(sv: &Tensor) -> Result<Tensor> {
     diff(sv)
 }

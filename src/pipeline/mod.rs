@@ -6,13 +6,11 @@ use std::path::Path;
 use anyhow::{Context, Result, bail};
 use serde::Deserialize;
 
-use crate::stage::Stage;
+use crate::stage::{PipelineFile, Stage};
 use crate::stages::REGISTRY;
-use file::PipelineFile;
 
 pub mod code_hash;
 pub mod code_identity;
-pub mod file;
 pub mod runner;
 pub mod stamps;
 
@@ -76,5 +74,36 @@ impl Pipeline {
             let names: Vec<_> = self.stages.iter().map(|s| s.name()).collect();
             format!("unknown stage '{name}': expected one of {}", names.join(", "))
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn smoke() -> String {
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/pipelines/smoke.toml")).unwrap()
+    }
+
+    #[test]
+    fn every_registered_stage_in_dependency_order() {
+        let p = Pipeline::parse(Path::new("smoke.toml"), smoke()).unwrap();
+        let names: Vec<&str> = p.stages.iter().map(|s| s.name()).collect();
+        assert_eq!(names, ["collect_train", "collect_test", "train", "encode", "probe", "nfq", "viz"]);
+        for (i, s) in p.stages.iter().enumerate() {
+            for input in s.inputs() {
+                assert!(names[..i].contains(input), "{} reads {input}, which comes later", s.name());
+            }
+        }
+        assert_eq!(p.stage("collect_test").unwrap().key_path("seed"), "collect.test.seed");
+        assert!(p.stage("nope").err().unwrap().to_string().contains("expected one of collect_train"));
+    }
+
+    #[test]
+    fn an_unknown_section_is_named_with_its_line() {
+        let text = smoke() + "\n[trian]\nseed = 1\n";
+        let line = text.lines().position(|l| l == "[trian]").unwrap() + 1;
+        let err = Pipeline::parse(Path::new("x.toml"), text).err().unwrap().to_string();
+        assert!(err.contains(&format!("unknown section `trian` (line {line})")), "{err}");
     }
 }

@@ -17,8 +17,8 @@ use crate::data::dataset::Dataset;
 use crate::data::episode::Episode;
 use crate::data::task::Task;
 use crate::model::encoder::{Encoder, EncoderShape};
-use crate::pipeline::file::PipelineFile;
-use crate::stage::{Ctx, Stage, Summary};
+use crate::model::priors;
+use crate::stage::{Ctx, PipelineFile, Stage, Summary};
 
 /// The splits and encoders `encode/` holds: `<encoder>_<split>.parquet`.
 pub const ENCODERS: [&str; 2] = ["trained", "random"];
@@ -80,12 +80,10 @@ pub fn encode_episodes(enc: &Encoder, alpha: f64, task: Task, episodes: &[Episod
             out.episode.push(ep.id);
             out.step.push(t as u32);
             out.p.extend_from_slice(&sp[t * k..(t + 1) * k]);
-            for d in 0..k {
-                out.v.push(if t == 0 {
-                    f32::NAN
-                } else {
-                    (alpha * (sp[t * k + d] - sp[(t - 1) * k + d]) as f64) as f32
-                });
+            if t == 0 {
+                out.v.extend(std::iter::repeat_n(f32::NAN, k));
+            } else {
+                out.v.extend(priors::velocity_of(&sp[t * k..(t + 1) * k], &sp[(t - 1) * k..t * k], alpha));
             }
             out.reward.push(ep.rewards[t]);
             let row = ep.action(t).iter().chain(ep.target(t)).chain(ep.qpos(t)).chain(ep.qvel(t));

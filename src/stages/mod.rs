@@ -3,8 +3,7 @@
 
 use anyhow::Result;
 
-use crate::pipeline::file::PipelineFile;
-use crate::stage::Stage;
+use crate::stage::{PipelineFile, Stage};
 
 pub mod collect;
 pub mod encode;

@@ -22,8 +22,7 @@ use serde::{Deserialize, Serialize};
 use crate::data::task::Task;
 use crate::model::adam::MlpAdam;
 use crate::model::mlp::Mlp;
-use crate::pipeline::file::PipelineFile;
-use crate::stage::{Ctx, Stage, Summary};
+use crate::stage::{Ctx, PipelineFile, Stage, Summary};
 use crate::stages::encode::{self, Encoded};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

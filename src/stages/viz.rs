@@ -20,8 +20,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::data::dataset::Dataset;
 use crate::io::plot;
-use crate::pipeline::file::PipelineFile;
-use crate::stage::{Ctx, Stage, Summary};
+use crate::stage::{Ctx, PipelineFile, Stage, Summary};
 use crate::stages::encode;
 
 pub const RECORDING: &str = "recording.rrd";

@@ -114,7 +114,7 @@ impl Env for TaskEnv<'_> {
                 let sp = self.encode()?;
                 let k = sp.len() / if self.repeat >= 2 { 2 } else { 1 };
                 let (prev, now) = if self.repeat >= 2 { sp.split_at(k) } else { (&self.prev_sp[..], &sp[..]) };
-                let sv: Vec<f32> = now.iter().zip(prev).map(|(a, b)| (alpha * (a - b) as f64) as f32).collect();
+                let sv = crate::model::priors::velocity_of(now, prev, alpha);
                 let now = now.to_vec();
                 self.prev_sp = now.clone();
                 [now, sv].concat()

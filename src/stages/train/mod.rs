@@ -13,8 +13,7 @@ use serde::Deserialize;
 use crate::data::dataset::Dataset;
 use crate::data::task::Task;
 use crate::io::safetensors::save_safetensors;
-use crate::pipeline::file::PipelineFile;
-use crate::stage::{Ctx, Stage, Summary};
+use crate::stage::{Ctx, PipelineFile, Stage, Summary};
 
 pub mod batches;
 pub mod config;
