@@ -88,7 +88,7 @@ pub fn default_workers() -> usize {
 /// What to do when the output directory already exists.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Existing {
-    /// Stop with an error (the command line: nothing is overwritten).
+    /// Stop with an error unless it is empty (the command line: nothing is overwritten).
     Refuse,
     /// Replace it once the new output is complete (`pve run`: the stamp says it is stale).
     Replace,
@@ -121,9 +121,10 @@ pub fn commit(stage: &dyn Stage, mut ctx: Ctx, existing: Existing, resume: Resum
         return stage.run(&ctx);
     }
     let out = std::mem::take(&mut ctx.out);
+    let empty = || std::fs::read_dir(&out).is_ok_and(|mut d| d.next().is_none());
     ensure!(
-        existing == Existing::Replace || !out.exists(),
-        "output {} exists: remove it or choose another --out",
+        existing == Existing::Replace || !out.exists() || empty(),
+        "output {} exists and is not empty: remove it or choose another --out",
         out.display()
     );
     let work = work_dir(&out);

@@ -107,7 +107,7 @@ fn targets_are_reward_plus_best_next_q_clamped() {
 
 #[test]
 fn fit_reduces_the_error_on_the_taken_actions_only() {
-    let q = QNet::new(2, 16, 2, 3, 1.0, 2).unwrap();
+    let mut q = QNet::new(2, 16, 2, 3, 1.0, 2).unwrap();
     let batch: Vec<Transition> = (0..8)
         .map(|i| Transition {
             state: vec![i as f32 / 8.0, 1.0 - i as f32 / 8.0],
@@ -126,20 +126,20 @@ fn fit_reduces_the_error_on_the_taken_actions_only() {
             .sum::<f64>()
     };
     let before = err(&q);
-    algorithm::fit(&q, &batch, &targets, 200).unwrap();
+    algorithm::fit(&mut q, &batch, &targets, 200).unwrap();
     let after = err(&q);
     assert!(after < 0.05 * before && after < 0.01, "squared error {before} -> {after}");
 
     // Only the taken actions' outputs are fitted: with every transition on action 0, the
     // output weights and biases of actions 1 and 2 do not move (the hidden layers do).
-    let q = QNet::new(2, 16, 2, 3, 1.0, 5).unwrap();
+    let mut q = QNet::new(2, 16, 2, 3, 1.0, 5).unwrap();
     let on0: Vec<Transition> = batch.iter().map(|t| Transition { action: 0, ..t.clone() }).collect();
     let out = |q: &QNet| -> (Vec<Vec<f32>>, Vec<f32>) {
-        (q.params[4].1.as_tensor().to_vec2::<f32>().unwrap(), q.params[5].1.as_tensor().to_vec1::<f32>().unwrap())
+        (q.net.weights[2].chunks(3).map(|r| r.to_vec()).collect(), q.net.biases[2].clone())
     };
-    let hidden = |q: &QNet| q.params[0].1.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let hidden = |q: &QNet| q.net.weights[0].clone();
     let (w0, b0, h0) = (out(&q).0, out(&q).1, hidden(&q));
-    algorithm::fit(&q, &on0, &targets, 20).unwrap();
+    algorithm::fit(&mut q, &on0, &targets, 20).unwrap();
     let (w1, b1) = out(&q);
     for r in 0..16 {
         assert_ne!(w0[r][0], w1[r][0], "action 0's weights are fitted");

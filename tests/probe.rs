@@ -118,7 +118,7 @@ fn regressor_gradients_match_candle_autograd() {
     use pve::model::mlp::Mlp;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
     let (n, sizes) = (7, [3, 5, 4, 2]);
-    let net = Mlp::new(&sizes, &mut rng);
+    let net = Mlp::new(&sizes, pve::model::mlp::Activation::Relu, &mut rng);
     let x: Vec<f32> = (0..n * sizes[0]).map(|_| rng.random_range(-1.0..1.0)).collect();
     let y: Vec<f32> = (0..n * sizes[3]).map(|_| rng.random_range(-1.0..1.0)).collect();
     let (loss, grads) = net.mse_gradient(&x, &y, n);

@@ -1,5 +1,6 @@
-//! The probe's regressor: a fully connected ReLU network trained with Adam on mean squared
-//! error, on plain f32 slices on the calling thread.
+//! The dense MLP: fully connected layers on plain f32 slices on the calling thread. It is the
+//! probe's regressor (ReLU, Adam on mean squared error) and NFQ's Q-network (sigmoid, Rprop on
+//! the taken actions' squared error).
 //!
 //! Why not candle: at these sizes (256 units, batches of 256) its per-op dispatch and the
 //! barrier its thread pool spins on cost several times the arithmetic (78% of a probe's time
@@ -8,11 +9,47 @@
 
 use rand::Rng;
 
-/// Layer sizes `sizes[0] -> sizes[1] -> ... -> sizes[L]`, ReLU after every layer but the last.
-/// Weights are row-major `fan_in x fan_out` (x W + b).
+use crate::kernels::gemm::matmul;
+use crate::kernels::sigmoid::TINY;
+
+/// The nonlinearity after every layer but the last (which is linear).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Activation {
+    Relu,
+    Sigmoid,
+}
+
+impl Activation {
+    fn apply(self, z: &mut [f32]) {
+        match self {
+            Activation::Relu => z.iter_mut().for_each(|v| *v = v.max(0.0)),
+            Activation::Sigmoid => crate::kernels::sigmoid::sigmoid(z),
+        }
+    }
+
+    /// Turns the gradient at a layer's output `a` into the gradient at its pre-activation.
+    fn backward(self, g: &mut [f32], a: &[f32]) {
+        match self {
+            Activation::Relu => g.iter_mut().zip(a).for_each(|(g, a)| {
+                if *a <= 0.0 {
+                    *g = 0.0
+                }
+            }),
+            // Flushed like the sigmoid's outputs (see [`crate::kernels::sigmoid::TINY`]).
+            Activation::Sigmoid => g.iter_mut().zip(a).for_each(|(g, a)| {
+                let d = *g * (a * (1.0 - a));
+                *g = if d.abs() < TINY { 0.0 } else { d };
+            }),
+        }
+    }
+}
+
+/// Layer sizes `sizes[0] -> sizes[1] -> ... -> sizes[L]`, `activation` after every layer but
+/// the last. Weights are row-major `fan_in x fan_out` (x W + b).
 #[derive(Clone, Debug)]
 pub struct Mlp {
     pub sizes: Vec<usize>,
+    pub activation: Activation,
     pub weights: Vec<Vec<f32>>,
     pub biases: Vec<Vec<f32>>,
 }
@@ -25,14 +62,14 @@ pub struct Gradients {
 
 impl Mlp {
     /// Weights and biases uniform in ±1/sqrt(fan_in) (PyTorch's default for linear layers).
-    pub fn new(sizes: &[usize], rng: &mut impl Rng) -> Mlp {
+    pub fn new(sizes: &[usize], activation: Activation, rng: &mut impl Rng) -> Mlp {
         let (mut weights, mut biases) = (Vec::new(), Vec::new());
         for pair in sizes.windows(2) {
             let bound = 1.0 / (pair[0] as f64).sqrt();
             weights.push((0..pair[0] * pair[1]).map(|_| rng.random_range(-bound..bound) as f32).collect());
             biases.push((0..pair[1]).map(|_| rng.random_range(-bound..bound) as f32).collect());
         }
-        Mlp { sizes: sizes.to_vec(), weights, biases }
+        Mlp { sizes: sizes.to_vec(), activation, weights, biases }
     }
 
     fn layers(&self) -> usize {
@@ -47,21 +84,9 @@ impl Mlp {
             let (fan_in, fan_out) = (self.sizes[l], self.sizes[l + 1]);
             let input = if l == 0 { x } else { &outs[l - 1] };
             let mut z: Vec<f32> = (0..n).flat_map(|_| self.biases[l].iter().copied()).collect();
-            crate::kernels::gemm::matmul(
-                n,
-                fan_out,
-                fan_in,
-                &mut z,
-                true,
-                input,
-                fan_in,
-                1,
-                &self.weights[l],
-                fan_out,
-                1,
-            );
+            matmul(n, fan_out, fan_in, &mut z, true, input, fan_in, 1, &self.weights[l], fan_out, 1);
             if l + 1 < self.layers() {
-                z.iter_mut().for_each(|v| *v = v.max(0.0));
+                self.activation.apply(&mut z);
             }
             outs.push(z);
         }
@@ -75,20 +100,27 @@ impl Mlp {
 
     /// The mean squared error over all n x d_out entries and its gradient.
     pub fn mse_gradient(&self, x: &[f32], y: &[f32], n: usize) -> (f32, Gradients) {
+        self.gradient(x, n, |pred| {
+            assert_eq!(y.len(), pred.len());
+            let count = pred.len() as f32;
+            let loss = pred.iter().zip(y).map(|(p, t)| (p - t) * (p - t)).sum::<f32>() / count;
+            (loss, pred.iter().zip(y).map(|(p, t)| 2.0 * (p - t) / count).collect())
+        })
+    }
+
+    /// A loss of the predictions and its gradient in the parameters: `loss` maps the n x d_out
+    /// predictions to the loss and its gradient in them.
+    pub fn gradient(&self, x: &[f32], n: usize, loss: impl FnOnce(&[f32]) -> (f32, Vec<f32>)) -> (f32, Gradients) {
         let outs = self.activations(x, n);
-        let pred = &outs[self.layers() - 1];
-        assert_eq!(y.len(), pred.len());
-        let count = pred.len() as f32;
-        let loss = pred.iter().zip(y).map(|(p, t)| (p - t) * (p - t)).sum::<f32>() / count;
+        let (value, mut dz) = loss(&outs[self.layers() - 1]);
         // dz: the gradient at the current layer's pre-activation, walked from the top down.
-        let mut dz: Vec<f32> = pred.iter().zip(y).map(|(p, t)| 2.0 * (p - t) / count).collect();
         let mut grads = Gradients { weights: vec![Vec::new(); self.layers()], biases: vec![Vec::new(); self.layers()] };
         for l in (0..self.layers()).rev() {
             let (fan_in, fan_out) = (self.sizes[l], self.sizes[l + 1]);
             let input = if l == 0 { x } else { &outs[l - 1] };
             // dW = input^T dz (fan_in x fan_out); db = column sums of dz.
             let mut dw = vec![0.0; fan_in * fan_out];
-            crate::kernels::gemm::matmul(fan_in, fan_out, n, &mut dw, false, input, 1, fan_in, &dz, fan_out, 1);
+            matmul(fan_in, fan_out, n, &mut dw, false, input, 1, fan_in, &dz, fan_out, 1);
             let mut db = vec![0.0; fan_out];
             for row in dz.chunks(fan_out) {
                 db.iter_mut().zip(row).for_each(|(s, v)| *s += v);
@@ -96,29 +128,95 @@ impl Mlp {
             grads.weights[l] = dw;
             grads.biases[l] = db;
             if l > 0 {
-                // d input = dz W^T, masked by the ReLU that produced the input.
+                // d input = dz W^T, through the activation that produced the input.
                 let mut dh = vec![0.0; n * fan_in];
-                crate::kernels::gemm::matmul(
-                    n,
-                    fan_in,
-                    fan_out,
-                    &mut dh,
-                    false,
-                    &dz,
-                    fan_out,
-                    1,
-                    &self.weights[l],
-                    1,
-                    fan_out,
-                );
-                dh.iter_mut().zip(input).for_each(|(g, a)| {
-                    if *a <= 0.0 {
-                        *g = 0.0
-                    }
-                });
+                matmul(n, fan_in, fan_out, &mut dh, false, &dz, fan_out, 1, &self.weights[l], 1, fan_out);
+                self.activation.backward(&mut dh, input);
                 dz = dh;
             }
         }
-        (loss, grads)
+        (value, grads)
+    }
+
+    /// Every parameter slice (weights and bias of each layer), in the order of
+    /// [`Gradients::slices`].
+    pub fn params_mut(&mut self) -> Vec<&mut [f32]> {
+        self.weights.iter_mut().zip(self.biases.iter_mut()).flat_map(|(w, b)| [&mut w[..], &mut b[..]]).collect()
+    }
+}
+
+impl Gradients {
+    /// Every gradient slice, in the order of [`Mlp::params_mut`].
+    pub fn slices(&self) -> Vec<&[f32]> {
+        self.weights.iter().zip(&self.biases).flat_map(|(w, b)| [&w[..], &b[..]]).collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use candle_core::{Device, Tensor, Var};
+    use rand::SeedableRng;
+
+    use super::*;
+
+    /// A saturated sigmoid network keeps its activations and gradients normal numbers.
+    #[test]
+    fn saturated_sigmoid_units_give_no_subnormals() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let mut net = Mlp::new(&[2, 16, 16, 3], Activation::Sigmoid, &mut rng);
+        net.weights.iter_mut().flatten().for_each(|w| *w *= 400.0);
+        let x: Vec<f32> = (0..40).map(|i| (i as f32 - 20.0) * 0.3).collect();
+        let (_, g) = net.gradient(&x, 20, |p| (0.0, p.iter().map(|v| v * 1e-3).collect()));
+        let outs = net.activations(&x, 20);
+        assert!(outs.iter().flatten().any(|&a| a == 0.0), "the test should saturate some units");
+        assert!(outs.iter().flatten().chain(g.slices().into_iter().flatten()).all(|v| !v.is_subnormal()));
+    }
+
+    /// Loss and gradients of a small sigmoid network against candle's autograd, on a loss that
+    /// only sees some outputs (as NFQ's does).
+    #[test]
+    fn sigmoid_gradients_match_autograd() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let net = Mlp::new(&[3, 5, 4, 2], Activation::Sigmoid, &mut rng);
+        let n = 7;
+        let x: Vec<f32> = (0..n * 3).map(|i| ((i * 37 % 11) as f32 - 5.0) / 4.0).collect();
+        let mask: Vec<f32> = (0..n * 2).map(|i| (i % 3 == 0) as u8 as f32).collect();
+        let (loss, g) = net.gradient(&x, n, |p| {
+            let loss = p.iter().zip(&mask).map(|(p, m)| m * (p - 0.5) * (p - 0.5)).sum::<f32>() / n as f32;
+            (loss, p.iter().zip(&mask).map(|(p, m)| 2.0 * m * (p - 0.5) / n as f32).collect())
+        });
+
+        let dev = Device::Cpu;
+        let vars: Vec<(Var, Var)> = net
+            .weights
+            .iter()
+            .zip(&net.biases)
+            .zip(net.sizes.windows(2))
+            .map(|((w, b), s)| {
+                let w = Var::from_tensor(&Tensor::from_slice(w, (s[0], s[1]), &dev).unwrap()).unwrap();
+                (w, Var::from_tensor(&Tensor::from_slice(b, s[1], &dev).unwrap()).unwrap())
+            })
+            .collect();
+        let mut h = Tensor::from_slice(&x, (n, 3), &dev).unwrap();
+        for (l, (w, b)) in vars.iter().enumerate() {
+            h = h.matmul(w.as_tensor()).unwrap().broadcast_add(b.as_tensor()).unwrap();
+            if l + 1 < vars.len() {
+                h = candle_core::Tensor::ones_like(&h)
+                    .unwrap()
+                    .broadcast_div(&(h.neg().unwrap().exp().unwrap() + 1.0).unwrap())
+                    .unwrap();
+            }
+        }
+        let m = Tensor::from_slice(&mask, (n, 2), &dev).unwrap();
+        let l = ((((h - 0.5).unwrap().sqr().unwrap() * m).unwrap().sum_all().unwrap()) / n as f64).unwrap();
+        assert!((l.to_scalar::<f32>().unwrap() - loss).abs() < 1e-6);
+        let grads = l.backward().unwrap();
+        for (i, (w, b)) in vars.iter().enumerate() {
+            for (var, ours) in [(w, &g.weights[i]), (b, &g.biases[i])] {
+                let theirs = grads.get(var).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                let worst = theirs.iter().zip(ours).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+                assert!(worst < 1e-6, "layer {i}: gradient differs by {worst}");
+            }
+        }
     }
 }

@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::data::task::Task;
 use crate::model::adam::MlpAdam;
-use crate::model::mlp::Mlp;
+use crate::model::mlp::{Activation, Mlp};
 use crate::stage::{Ctx, PipelineFile, Stage, Summary};
 use crate::stages::encode::{self, Encoded};
 
@@ -90,7 +90,7 @@ pub fn regress(
     ensure!(!x_test.is_empty(), "probe needs at least 1 test sample");
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
     let sizes: Vec<usize> = [d_in].into_iter().chain((0..cfg.layers).map(|_| cfg.hidden)).chain([d_out]).collect();
-    let mut net = Mlp::new(&sizes, &mut rng);
+    let mut net = Mlp::new(&sizes, Activation::Relu, &mut rng);
     let mut adam = MlpAdam::new(&net, cfg.learning_rate);
     let to_f32 = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
     let (x_train, y_train) = (to_f32(x_train), to_f32(y_train));

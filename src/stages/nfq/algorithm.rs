@@ -20,10 +20,13 @@
 //! so its outputs stay in a sigmoid network's comfortable range.
 
 use anyhow::{Result, ensure};
-use candle_core::{Device, Tensor, Var};
+use candle_core::{Device, Tensor};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
+
+use crate::model::mlp::{Activation, Mlp};
+use crate::model::rprop::Rprop;
 
 /// A control problem with discrete actions, seen through some state representation.
 pub trait Env {
@@ -151,55 +154,40 @@ impl NfqConfig {
 // ---------------------------------------------------------------------------------------
 // The Q-network
 
-/// Fully connected, sigmoid hidden layers, one linear output per action. Weights are
-/// `in x out` so a batch is `x W + b`.
+/// The dense MLP with sigmoid hidden layers and one linear output per action; its outputs
+/// are Q / scale.
 pub struct QNet {
-    pub params: Vec<(String, Var)>,
+    pub net: Mlp,
     pub scale: f64,
-    layers: usize,
 }
 
 impl QNet {
     /// PyTorch-style uniform initialisation from a seeded stream.
     pub fn new(d_in: usize, hidden: usize, layers: usize, n_actions: usize, scale: f64, seed: u64) -> Result<QNet> {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let mut params = Vec::new();
-        let mut fan_in = d_in;
-        for (l, fan_out) in (0..layers).map(|_| hidden).chain([n_actions]).enumerate() {
-            let bound = 1.0 / (fan_in as f32).sqrt();
-            let w: Vec<f32> = (0..fan_in * fan_out).map(|_| rng.random_range(-bound..bound)).collect();
-            let b: Vec<f32> = (0..fan_out).map(|_| rng.random_range(-bound..bound)).collect();
-            params.push((
-                format!("l{l}.weight"),
-                Var::from_tensor(&Tensor::from_vec(w, (fan_in, fan_out), &Device::Cpu)?)?,
-            ));
-            params.push((format!("l{l}.bias"), Var::from_tensor(&Tensor::from_vec(b, fan_out, &Device::Cpu)?)?));
-            fan_in = fan_out;
-        }
-        Ok(QNet { params, scale, layers })
-    }
-
-    /// Network outputs (Q / scale), n x actions.
-    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let mut h = x.clone();
-        for l in 0..=self.layers {
-            h = h.matmul(self.params[2 * l].1.as_tensor())?.broadcast_add(self.params[2 * l + 1].1.as_tensor())?;
-            if l < self.layers {
-                h = (h.neg()?.exp()? + 1.0)?.recip()?; // sigmoid
-            }
-        }
-        Ok(h)
+        let sizes: Vec<usize> = std::iter::once(d_in).chain((0..layers).map(|_| hidden)).chain([n_actions]).collect();
+        let net = Mlp::new(&sizes, Activation::Sigmoid, &mut ChaCha8Rng::seed_from_u64(seed));
+        Ok(QNet { net, scale })
     }
 
     /// Q-values (in rescaled-return units) of `n` states, row-major n x actions.
     pub fn q_values(&self, states: &[f32], d: usize) -> Result<Vec<f32>> {
         let n = states.len() / d;
-        let out = self.forward(&Tensor::from_slice(states, (n, d), &Device::Cpu)?)?;
-        Ok(out.flatten_all()?.to_vec1::<f32>()?.into_iter().map(|q| q * self.scale as f32).collect())
+        Ok(self.net.forward(states, n).into_iter().map(|q| q * self.scale as f32).collect())
     }
 
     pub fn greedy(&self, state: &[f32]) -> Result<usize> {
         Ok(argmax(&self.q_values(state, state.len())?))
+    }
+
+    /// The parameters as tensors named `l<layer>.weight` (in x out) and `l<layer>.bias`.
+    pub fn tensors(&self) -> Result<Vec<(String, Tensor)>> {
+        let mut out = Vec::new();
+        for (l, ((w, b), s)) in self.net.weights.iter().zip(&self.net.biases).zip(self.net.sizes.windows(2)).enumerate()
+        {
+            out.push((format!("l{l}.weight"), Tensor::from_slice(w, (s[0], s[1]), &Device::Cpu)?));
+            out.push((format!("l{l}.bias"), Tensor::from_slice(b, s[1], &Device::Cpu)?));
+        }
+        Ok(out)
     }
 }
 
@@ -228,62 +216,35 @@ pub fn targets(q: &QNet, batch: &[Transition], discount: f64, max_cost: f64) -> 
         .collect())
 }
 
-/// Full-batch iRprop- (Igel & Huesken 2000) on the squared error of Q(s, a) / scale against
-/// target / scale; the step sizes restart at every fit, the weights do not (warm start).
-pub fn fit(q: &QNet, batch: &[Transition], targets: &[f64], epochs: usize) -> Result<f64> {
-    const UP: f32 = 1.2;
-    const DOWN: f32 = 0.5;
+/// Full-batch iRprop- on the squared error of Q(s, a) / scale against target / scale (the
+/// taken action's output only); the step sizes restart at every fit, the weights do not (warm
+/// start).
+pub fn fit(q: &mut QNet, batch: &[Transition], targets: &[f64], epochs: usize) -> Result<f64> {
     const STEP0: f32 = 0.01;
-    const STEP_MIN: f32 = 1e-6;
-    const STEP_MAX: f32 = 1.0;
     let n = batch.len();
-    let d = batch[0].state.len();
-    let dev = Device::Cpu;
-    let x = Tensor::from_vec(batch.iter().flat_map(|t| t.state.iter().copied()).collect(), (n, d), &dev)?;
-    let n_actions = q.params.last().unwrap().1.dim(0)?;
-    let mut mask = vec![0f32; n * n_actions];
-    let mut y = vec![0f32; n * n_actions];
-    for (i, t) in batch.iter().enumerate() {
-        mask[i * n_actions + t.action] = 1.0;
-        y[i * n_actions + t.action] = (targets[i] / q.scale) as f32;
-    }
-    let mask = Tensor::from_vec(mask, (n, n_actions), &dev)?;
-    let y = Tensor::from_vec(y, (n, n_actions), &dev)?;
-    let mut weights: Vec<Vec<f32>> = q
-        .params
+    let x: Vec<f32> = batch.iter().flat_map(|t| t.state.iter().copied()).collect();
+    let n_actions = *q.net.sizes.last().unwrap();
+    let y: Vec<(usize, f32)> = batch
         .iter()
-        .map(|(_, v)| v.as_tensor().flatten_all()?.to_vec1::<f32>())
-        .collect::<candle_core::Result<_>>()?;
-    let mut step: Vec<Vec<f32>> = weights.iter().map(|w| vec![STEP0; w.len()]).collect();
-    let mut prev: Vec<Vec<f32>> = weights.iter().map(|w| vec![0.0; w.len()]).collect();
+        .zip(targets)
+        .enumerate()
+        .map(|(i, (t, y))| (i * n_actions + t.action, (y / q.scale) as f32))
+        .collect();
+    let mut rprop = Rprop::new(&q.net, STEP0);
     let mut loss_value = 0.0;
     for _ in 0..epochs {
-        let err = ((q.forward(&x)? - &y)? * &mask)?;
-        let loss = (err.sqr()?.sum_all()? / n as f64)?;
-        loss_value = loss.to_scalar::<f32>()? as f64;
-        let grads = loss.backward()?;
-        for (i, (_, var)) in q.params.iter().enumerate() {
-            let Some(g) = grads.get(var) else { continue };
-            let g = g.flatten_all()?.to_vec1::<f32>()?;
-            let (w, s, p) = (&mut weights[i], &mut step[i], &mut prev[i]);
-            for j in 0..w.len() {
-                let mut gj = g[j];
-                let sign = gj * p[j];
-                if sign > 0.0 {
-                    s[j] = (s[j] * UP).min(STEP_MAX);
-                } else if sign < 0.0 {
-                    s[j] = (s[j] * DOWN).max(STEP_MIN);
-                    gj = 0.0;
-                }
-                if gj > 0.0 {
-                    w[j] -= s[j];
-                } else if gj < 0.0 {
-                    w[j] += s[j];
-                }
-                p[j] = gj;
+        let (loss, grads) = q.net.gradient(&x, n, |pred| {
+            let mut d = vec![0.0; pred.len()];
+            let mut loss = 0.0;
+            for &(j, y) in &y {
+                let err = pred[j] - y;
+                loss += err * err;
+                d[j] = 2.0 * err / n as f32;
             }
-            var.set(&Tensor::from_slice(w, var.shape(), &dev)?)?;
-        }
+            (loss / n as f32, d)
+        });
+        loss_value = loss as f64;
+        rprop.step(&mut q.net, &grads);
     }
     Ok(loss_value)
 }
@@ -336,7 +297,7 @@ pub fn run_trial(
     seed: u64,
     on_epoch: &mut dyn FnMut(&EpochResult),
 ) -> Result<(QNet, Vec<EpochResult>)> {
-    let q = QNet::new(env.state_dim(), cfg.hidden, cfg.layers, env.n_actions(), env.max_cost(), seed)?;
+    let mut q = QNet::new(env.state_dim(), cfg.hidden, cfg.layers, env.n_actions(), env.max_cost(), seed)?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     rng.set_stream(1); // exploration draws, apart from the initialisation stream
     let mut batch: Vec<Transition> = Vec::new();
@@ -351,7 +312,7 @@ pub fn run_trial(
         let fit_start = std::time::Instant::now();
         for _ in 0..cfg.iterations {
             let t = targets(&q, &batch, cfg.discount, env.max_cost())?;
-            loss = fit(&q, &batch, &t, cfg.fit_epochs)?;
+            loss = fit(&mut q, &batch, &t, cfg.fit_epochs)?;
         }
         fit_seconds += fit_start.elapsed().as_secs_f64();
         let (eval, ret) = episode(env, &q, 0.0, &mut rng)?;

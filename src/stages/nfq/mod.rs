@@ -167,8 +167,8 @@ pub fn nfq(
     let mut qnets = HashMap::new();
     for ((source, trial), done) in jobs.iter().zip(by_job) {
         let (q, res) = done.context("an nfq job did not run")?;
-        for (name, var) in &q.params {
-            qnets.insert(format!("{source}/trial{trial}/{name}"), var.as_tensor().clone());
+        for (name, t) in q.tensors()? {
+            qnets.insert(format!("{source}/trial{trial}/{name}"), t);
         }
         rows.extend(res.into_iter().map(|result| CurveRow { source: source.clone(), trial: *trial, result }));
     }
