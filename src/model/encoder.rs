@@ -64,6 +64,9 @@ impl EncoderShape {
     }
 }
 
+/// The fused CPU op takes fc1's weight (the one large parameter) apart from the others.
+const FC1_WEIGHT: &str = "fc1.weight";
+
 /// The encoder's parameters as trainable variables, in layer order (weight, bias, ...).
 pub struct Encoder {
     pub shape: EncoderShape,
@@ -106,8 +109,10 @@ impl Encoder {
         if fast {
             // The whole network in one op (crate::kernels::conv), from the NHWC frames: every parameter but
             // fc1's weight packed in one flat tensor, fc1's weight apart.
-            let small = [0, 1, 2, 3, 4, 5, 7, 8, 9, 10, 11].map(|i| self.param(i).flatten_all());
-            let small = small.into_iter().collect::<candle_core::Result<Vec<_>>>()?;
+            let small =
+                self.params.iter().filter(|(name, _)| name != FC1_WEIGHT).map(|(_, v)| v.as_tensor().flatten_all());
+            let small = small.collect::<candle_core::Result<Vec<_>>>()?;
+            let fc1_weight = self.params.iter().find(|(name, _)| name == FC1_WEIGHT).context("encoder has no fc1")?;
             let mut layers = Vec::new();
             let mut cin = 3;
             for c in CONV_CHANNELS {
@@ -120,7 +125,7 @@ impl Encoder {
             return Ok(crate::kernels::conv::conv_stack(
                 &x,
                 &packed,
-                self.param(6),
+                fc1_weight.1.as_tensor(),
                 (&layers, &dense),
                 geometry,
                 self.kernels,
