@@ -55,19 +55,8 @@ impl Default for ProbeConfig {
 }
 
 /// Column-wise mean and std (std floored so constant columns do not divide by zero).
-fn stats(x: &[f64], n: usize, d: usize) -> (Vec<f64>, Vec<f64>) {
-    let mut mean = vec![0.0; d];
-    let mut var = vec![0.0; d];
-    for r in 0..n {
-        for c in 0..d {
-            mean[c] += x[r * d + c] / n as f64;
-        }
-    }
-    for r in 0..n {
-        for c in 0..d {
-            var[c] += (x[r * d + c] - mean[c]).powi(2) / n as f64;
-        }
-    }
+fn stats(x: &[f64], d: usize) -> (Vec<f64>, Vec<f64>) {
+    let (mean, var) = crate::stats::column_mean_var(x.chunks(d), d);
     (mean, var.into_iter().map(|v| v.sqrt().max(1e-8)).collect())
 }
 
@@ -208,7 +197,7 @@ pub fn probe_states(
     ds: usize,
     dy: usize,
 ) -> Result<ProbeResult> {
-    let (sx, sy) = (stats(s_tr, s_tr.len() / ds, ds), stats(y_tr, y_tr.len() / dy, dy));
+    let (sx, sy) = (stats(s_tr, ds), stats(y_tr, dy));
     let (xn_tr, xn_te) = (normalise(s_tr, ds, &sx), normalise(s_te, ds, &sx));
     let (yn_tr, yn_te) = (normalise(y_tr, dy, &sy), normalise(y_te, dy, &sy));
     let pred = regress(cfg, &xn_tr, &yn_tr, &xn_te, ds, dy)?;
