@@ -132,7 +132,8 @@ pub fn commit(stage: &dyn Stage, mut ctx: Ctx, existing: Existing, resume: Resum
     ctx.resume = resume != Resume::Never && work.exists() && stage.can_resume(&ctx);
     ensure!(
         ctx.resume || resume != Resume::Required,
-        "--resume: no checkpoint of this configuration, data and code in {}",
+        "--resume: no checkpoint to continue in {} (there is none, or it is corrupt or was written with \
+         another configuration, dataset or code)",
         work.display()
     );
     if work.exists() && !ctx.resume {

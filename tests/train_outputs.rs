@@ -253,12 +253,18 @@ fn bad_training_input_is_a_clear_error() {
     let cfg = TrainConfig { sequence_length: 5, ..tiny_config() };
     let e = train_err(&data, &tmp.path().join("none"), &cfg, &["--resume"]);
     assert!(e.contains("no checkpoint"), "{e}");
-    std::fs::create_dir_all(tmp.path().join("corrupt")).unwrap();
-    std::fs::write(tmp.path().join("corrupt/checkpoint.safetensors"), b"garbage").unwrap();
-    let e = train_err(&data, &tmp.path().join("corrupt"), &cfg, &["--resume"]);
-    assert!(e.contains("checkpoint") && e.contains("missing or corrupt"), "{e}");
-    let e = train_err(&data, &tmp.path().join("corrupt"), &cfg, &[]);
+    // A corrupt checkpoint in the work directory an interrupted run left.
+    let corrupt = tmp.path().join("corrupt");
+    std::fs::create_dir_all(pve::stage::work_dir(&corrupt)).unwrap();
+    std::fs::write(pve::stage::work_dir(&corrupt).join("checkpoint.safetensors"), b"garbage").unwrap();
+    let e = train_err(&data, &corrupt, &cfg, &["--resume"]);
+    assert!(e.contains("checkpoint") && e.contains("corrupt"), "{e}");
+    // An output directory with someone's files in it is never written into.
+    std::fs::create_dir_all(&corrupt).unwrap();
+    std::fs::write(corrupt.join("notes.txt"), "mine").unwrap();
+    let e = train_err(&data, &corrupt, &cfg, &[]);
     assert!(e.contains("is not empty"), "{e}");
+    assert_eq!(std::fs::read_to_string(corrupt.join("notes.txt")).unwrap(), "mine");
 
     std::fs::write(tmp.path().join("bad.toml"), "learning_rat = 0.1\n").unwrap();
     let st = Command::new(BIN)

@@ -213,3 +213,10 @@ impl FromStr for Task {
         })
     }
 }
+
+/// The task alone, from a pipeline file's `[collect]` section: the stages whose defaults
+/// follow the task (train, nfq) read it with their own section.
+#[derive(Clone, Copy, Debug, Deserialize)]
+pub struct TaskOnly {
+    pub task: Task,
+}

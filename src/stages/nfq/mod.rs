@@ -214,12 +214,7 @@ pub struct Nfq {
 struct Sections {
     #[serde(default)]
     nfq: NfqConfig,
-    collect: TaskOnly,
-}
-
-#[derive(Deserialize)]
-struct TaskOnly {
-    task: Task,
+    collect: crate::data::task::TaskOnly,
 }
 
 pub fn from_pipeline(file: &PipelineFile) -> Result<Vec<Box<dyn Stage>>> {

@@ -11,7 +11,6 @@ use candle_core::Device;
 use serde::Deserialize;
 
 use crate::data::dataset::Dataset;
-use crate::data::task::Task;
 use crate::io::safetensors::save_safetensors;
 use crate::stage::{Ctx, PipelineFile, Stage, Summary};
 
@@ -121,12 +120,7 @@ pub struct Train {
 struct Sections {
     #[serde(default)]
     train: TrainConfig,
-    collect: TaskOnly,
-}
-
-#[derive(Deserialize)]
-struct TaskOnly {
-    task: Task,
+    collect: crate::data::task::TaskOnly,
 }
 
 pub fn from_pipeline(file: &PipelineFile) -> Result<Vec<Box<dyn Stage>>> {
