@@ -68,7 +68,7 @@ fn render(
 }
 
 fn range(path: &Path, values: impl Iterator<Item = f64>) -> Result<(f64, f64)> {
-    let (lo, hi) = values.filter(|v| v.is_finite()).fold((f64::MAX, f64::MIN), |(a, b), v| (a.min(v), b.max(v)));
+    let (lo, hi) = crate::stats::min_max(values.filter(|v| v.is_finite()));
     if lo > hi {
         bail!("{}: nothing finite to plot", path.display());
     }

@@ -166,7 +166,7 @@ pub fn viz(inp: &VizInputs, out: &Path) -> Result<VizReport> {
     let k = train.k;
     let as_f64 = |p: &[f32]| p.iter().map(|&v| v as f64).collect::<Vec<f64>>();
     let pca = Pca::fit(&as_f64(&train.p), k)?;
-    let (rmin, rmax) = test.reward.iter().fold((f64::MAX, f64::MIN), |(a, b), &r| (a.min(r), b.max(r)));
+    let (rmin, rmax) = crate::stats::min_max(test.reward.iter().copied());
     let norm_reward = |r: f64| if rmax > rmin { (r - rmin) / (rmax - rmin) } else { 0.5 };
     let proj: Vec<[f64; 3]> = test.p.chunks(k).map(|r| pca.project(&as_f64(r))).collect();
 
@@ -319,7 +319,7 @@ fn log_training(rec: &rerun::RecordingStream, train_dir: &Path) -> Result<usize>
         rec.set_time_sequence("train_step", s.step as i64);
         let pca = Pca::fit(&s.p, s.k)?;
         let pts: Vec<[f64; 3]> = s.p.chunks(s.k).map(|r| pca.project(r)).collect();
-        let (lo, hi) = s.reward.iter().fold((f64::MAX, f64::MIN), |(a, b), &r| (a.min(r), b.max(r)));
+        let (lo, hi) = crate::stats::min_max(s.reward.iter().copied());
         rec.log(
             "training/states",
             &rerun::Points3D::new(pts.iter().map(|&p| f32x3(p)))
