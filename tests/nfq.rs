@@ -232,3 +232,21 @@ fn the_control_state_is_position_and_alpha_times_the_last_step() {
         assert!(o1.reward > 0.0 && o1.rescaled == o1.reward - repeat as f64);
     }
 }
+
+#[test]
+fn the_optimal_reference_is_the_best_sequence_on_a_short_horizon() {
+    use pve::data::task::Task;
+    use pve::stages::nfq::optimal;
+    // 4 decisions of 3 actions: 81 sequences, all of them replayed.
+    let mut best = f64::MIN;
+    for code in 0..81usize {
+        let seq: Vec<usize> = (0..4).map(|d| code / 3usize.pow(d) % 3).collect();
+        best = best.max(optimal::replay(Task::Pendulum, 4, &seq).unwrap());
+    }
+    let r = optimal::beam_search(Task::Pendulum, 4, 4, 81, 1e-9).unwrap();
+    assert!((r.ret - best).abs() < 1e-9, "beam {} vs exhaustive {best}", r.ret);
+    assert!((optimal::replay(Task::Pendulum, 4, &r.actions).unwrap() - r.ret).abs() < 1e-9);
+    // A narrow beam finds no more than the best, and reports its budget.
+    let narrow = optimal::beam_search(Task::Pendulum, 4, 4, 2, 0.05).unwrap();
+    assert!(narrow.ret <= best + 1e-9 && narrow.budget().contains("width 2"));
+}

@@ -125,9 +125,28 @@ fn smoke_pipeline_writes_nfq_curves_and_a_verified_recording() {
     assert!(out.status.success(), "epochs.parquet check failed:\n{}", String::from_utf8_lossy(&out.stderr));
     let n_epochs: usize = String::from_utf8_lossy(&out.stdout).trim().parse().unwrap();
     assert_eq!(n_epochs, nfq.sources.len() * nfq.epochs);
-    for f in ["curves.png", "summary.md", "q_networks.safetensors"] {
+    for f in ["curves.png", "summary.md", "q_networks.safetensors", "optimal.parquet"] {
         assert!(dir.join("nfq").join(f).exists(), "nfq/{f} missing");
     }
+    // The optimal reference, and every source's final return as a fraction of it.
+    let py = std::env::var("PVE_PYTHON").unwrap_or_else(|_| "python3".into());
+    let out = Command::new(&py)
+        .arg("-c")
+        .arg("import sys, polars as pl; o = pl.read_parquet(sys.argv[1]); print(o['return'][0], o['horizon'][0], o['method'][0])")
+        .arg(dir.join("nfq/optimal.parquet"))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "optimal.parquet: {}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8_lossy(&out.stdout).into_owned();
+    let fields: Vec<&str> = text.split_whitespace().collect();
+    let best: f64 = fields[0].parse().unwrap();
+    assert!(best > 0.0 && best <= horizon, "{text}");
+    assert_eq!(fields[1..], ["16", "beam", "search"], "{text}");
+    let summary = std::fs::read_to_string(dir.join("nfq/summary.md")).unwrap();
+    assert!(
+        summary.contains(&format!("Optimal reference: {best:.2}")) && summary.contains("| of optimal |"),
+        "{summary}"
+    );
 
     // The recording: rerun's verifier accepts it ...
     let viz = dir.join("viz");

@@ -127,6 +127,20 @@ impl Task {
         }
     }
 
+    /// How far a state is from the rewarded region, for planners that need a direction where
+    /// the reward is flat: ball in cup's reward is 0 until the catch, so this is the ball's
+    /// distance to the middle of the cup's inside; the pendulum's and cart-pole's rewards are
+    /// shaped already (0).
+    pub fn goal_distance(self, qpos: &[f64]) -> f64 {
+        match self {
+            Task::Pendulum | Task::Cartpole => 0.0,
+            Task::BallInCup => {
+                let (dx, dz) = (qpos[2] - qpos[0], qpos[3] - qpos[1]);
+                (dx * dx + (dz - 0.5 * (CUP_IN_Z.0 + CUP_IN_Z.1)).powi(2)).sqrt()
+            }
+        }
+    }
+
     /// The start of a control episode (NFQ): pendulum and pole hanging down at rest, cart
     /// centred; cup centred with the ball hanging at rest on its string. Returns (qpos, qvel).
     pub fn control_start(self) -> (Vec<f64>, Vec<f64>) {
@@ -143,6 +157,15 @@ impl Task {
         match self {
             Task::Pendulum | Task::Cartpole => 4,
             Task::BallInCup => 6,
+        }
+    }
+
+    /// Beam width of NFQ's optimal reference: wide enough that doubling it finds no better
+    /// sequence (pendulum, cart-pole) or that finds a catch (ball in cup), 4-13 s on one core.
+    pub fn optimal_width(self) -> usize {
+        match self {
+            Task::Pendulum | Task::Cartpole => 1000,
+            Task::BallInCup => 300,
         }
     }
 

@@ -116,11 +116,18 @@ pub struct Band {
 }
 
 /// The paper's learning-curve figure: per series a mean line, an inner band and a lighter
-/// outer band.
-pub fn bands(path: &Path, title: &str, x_desc: &str, y_desc: &str, series: &[Band]) -> Result<()> {
+/// outer band; `levels` are dashed horizontal reference lines (e.g. the optimal return).
+pub fn bands(
+    path: &Path,
+    title: &str,
+    x_desc: &str,
+    y_desc: &str,
+    series: &[Band],
+    levels: &[(&str, f64)],
+) -> Result<()> {
     let (x0, x1) = range(path, series.iter().flat_map(|b| b.x.iter().copied()))?;
-    let (y0, y1) =
-        range(path, series.iter().flat_map(|b| b.outer.iter().flat_map(|&(a, c)| [a, c]).chain(b.mean.clone())))?;
+    let ys = series.iter().flat_map(|b| b.outer.iter().flat_map(|&(a, c)| [a, c]).chain(b.mean.clone()));
+    let (y0, y1) = range(path, ys.chain(levels.iter().map(|l| l.1)))?;
     render(path, |root| {
         let mut chart = chart(&root, title, (x0, x1), (y0, y1), (x_desc, y_desc))?;
         for (i, b) in series.iter().enumerate() {
@@ -135,6 +142,14 @@ pub fn bands(path: &Path, title: &str, x_desc: &str, y_desc: &str, series: &[Ban
                 .map_err(err)?
                 .label(b.name.as_str())
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+        }
+        for (name, y) in levels {
+            let dashes = DashedLineSeries::new([(x0, *y), (x1, *y)], 8, 5, BLACK.stroke_width(2));
+            chart
+                .draw_series(dashes)
+                .map_err(err)?
+                .label(*name)
+                .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK.stroke_width(2)));
         }
         chart
             .configure_series_labels()

@@ -88,6 +88,11 @@ pub struct NfqConfig {
     pub epsilon: f64,
     /// 1 = no discounting (the paper); kept as an option.
     pub discount: f64,
+    /// Beam width of the optimal reference's search (`optimal.rs`; default: the task's, 0 =
+    /// no reference).
+    pub optimal_width: Option<usize>,
+    /// Its state cells: the true state's targets quantised to this step.
+    pub optimal_cell: f64,
 }
 
 impl Default for NfqConfig {
@@ -106,6 +111,8 @@ impl Default for NfqConfig {
             episodes_per_epoch: 1,
             epsilon: 0.1,
             discount: 1.0,
+            optimal_width: None,
+            optimal_cell: 0.05,
         }
     }
 }
@@ -118,6 +125,7 @@ impl NfqConfig {
     pub fn resolve(mut self, task: crate::data::task::Task) -> NfqConfig {
         self.horizon.get_or_insert(task.control_horizon());
         self.action_repeat.get_or_insert(task.action_repeat());
+        self.optimal_width.get_or_insert(task.optimal_width());
         self
     }
 
@@ -147,6 +155,7 @@ impl NfqConfig {
         ensure!(self.episodes_per_epoch >= 1, "nfq.episodes_per_epoch must be at least 1");
         ensure!((0.0..=1.0).contains(&self.epsilon), "nfq.epsilon = {}: expected 0 to 1", self.epsilon);
         ensure!(self.discount > 0.0 && self.discount <= 1.0, "nfq.discount = {}: expected (0, 1]", self.discount);
+        ensure!(self.optimal_cell > 0.0, "nfq.optimal_cell = {}: expected > 0", self.optimal_cell);
         Ok(())
     }
 }

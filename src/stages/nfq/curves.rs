@@ -9,6 +9,7 @@ use arrow_array::{ArrayRef, Float64Array, RecordBatch, StringArray, UInt32Array}
 
 use crate::data::task::Task;
 use crate::stages::nfq::algorithm::{EpochResult, NfqConfig};
+use crate::stages::nfq::optimal::Reference;
 
 use crate::stats::{mean, stderr};
 
@@ -17,6 +18,7 @@ pub const CURVES_PNG: &str = "curves.png";
 pub const SUMMARY: &str = "summary.md";
 pub const EPOCHS: &str = "epochs.parquet";
 pub const QNETS: &str = "q_networks.safetensors";
+pub const OPTIMAL: &str = "optimal.parquet";
 
 /// One row of `curves.parquet`.
 #[derive(Clone, Debug)]
@@ -39,6 +41,8 @@ pub struct SourceSummary {
     pub seconds_per_epoch: f64,
     /// Share of the wall time spent fitting the Q-network.
     pub fit_share: f64,
+    /// `final_mean` as a fraction of the optimal reference's return.
+    pub of_optimal: Option<f64>,
 }
 
 /// Epochs averaged for a curve's final level.
@@ -74,7 +78,9 @@ pub fn epoch_stats(rows: &[CurveRow], cfg: &NfqConfig) -> Vec<(String, Vec<Epoch
     cfg.sources.iter().map(|s| (s.clone(), per_epoch(rows, s, cfg.epochs).into_iter().map(stats).collect())).collect()
 }
 
-pub fn summarise(rows: &[CurveRow], cfg: &NfqConfig) -> Vec<SourceSummary> {
+/// Per source: its final level, best epoch, when it reached 90% of the true state's final
+/// level, and (given the optimal reference's return) its final level as a fraction of that.
+pub fn summarise(rows: &[CurveRow], cfg: &NfqConfig, optimal: Option<f64>) -> Vec<SourceSummary> {
     let last = FINAL_EPOCHS.min(cfg.epochs);
     let finals = |source: &str| -> Vec<f64> {
         (0..cfg.trials)
@@ -106,27 +112,44 @@ pub fn summarise(rows: &[CurveRow], cfg: &NfqConfig) -> Vec<SourceSummary> {
                 reaches_90: true_final.filter(|t| *t > 0.0).and_then(|t| curve.iter().position(|&m| m >= 0.9 * t)),
                 seconds_per_epoch: mean(&secs) / cfg.epochs as f64,
                 fit_share: fit / secs.iter().sum::<f64>().max(1e-12),
+                of_optimal: optimal.filter(|o| *o > 0.0).map(|o| mean(&f) / o),
             }
         })
         .collect()
 }
 
-pub fn report_markdown(task: Task, camera: &str, cfg: &NfqConfig, summary: &[SourceSummary]) -> String {
+pub fn report_markdown(
+    task: Task,
+    camera: &str,
+    cfg: &NfqConfig,
+    summary: &[SourceSummary],
+    optimal: Option<&Reference>,
+) -> String {
     let (decisions, repeat) = cfg.decisions(task);
     let h = decisions * repeat;
     let mut s = format!(
         "# NFQ on {task} ({camera} camera)\n\n{} trials x {} epochs per source; greedy return = sum of the task's \
-         reward over {h} control steps (best possible {h}); final = mean of the last {} epochs.\n\n\
-         | source | final return (mean ± s.e.) | best epoch mean | first epoch >= 90% of true-state final | s/epoch | s/trial | fitting |\n\
-         |---|---|---|---|---|---|---|\n",
+         reward over {h} control steps (best possible {h}); final = mean of the last {} epochs.\n\n",
         cfg.trials,
         cfg.epochs,
         FINAL_EPOCHS.min(cfg.epochs)
     );
+    if let Some(r) = optimal {
+        s += &format!(
+            "Optimal reference: {:.2}, the best return from the control start with the same actions, decision \
+             interval and horizon that a {} over action sequences on the true simulator found ({}).\n\n",
+            r.ret,
+            r.method(),
+            r.budget()
+        );
+    }
+    s += "| source | final return (mean ± s.e.) | of optimal | best epoch mean | first epoch >= 90% of true-state final | s/epoch | s/trial | fitting |\n\
+          |---|---|---|---|---|---|---|---|\n";
     for r in summary {
         let reach = r.reaches_90.map_or("never".to_string(), |e| e.to_string());
+        let of = r.of_optimal.map_or("-".to_string(), |f| format!("{:.0}%", 100.0 * f));
         s += &format!(
-            "| {} | {:.2} ± {:.2} | {:.2} | {} | {:.2} | {:.1} | {:.0}% |\n",
+            "| {} | {:.2} ± {:.2} | {of} | {:.2} | {} | {:.2} | {:.1} | {:.0}% |\n",
             r.source,
             r.final_mean,
             r.final_stderr,
@@ -171,6 +194,33 @@ pub fn write_epochs(path: &Path, rows: &[CurveRow], cfg: &NfqConfig, metadata: &
         ("stderr", f64s(&|x| x.stderr)),
         ("min", f64s(&|x| x.min)),
         ("max", f64s(&|x| x.max)),
+    ];
+    crate::io::parquet::write_parquet(path, &RecordBatch::try_from_iter(cols)?, metadata)
+}
+
+/// `optimal.parquet`: one row (task, camera, return, method, budget, decisions, action_repeat,
+/// horizon, the action indices as a comma-separated list).
+pub fn write_optimal(
+    path: &Path,
+    task: Task,
+    camera: &str,
+    r: &Reference,
+    repeat: usize,
+    metadata: &[(String, String)],
+) -> Result<()> {
+    let one = |v: &str| -> ArrayRef { Arc::new(StringArray::from_iter_values([v])) };
+    let count = |v: usize| -> ArrayRef { Arc::new(UInt32Array::from_iter_values([v as u32])) };
+    let actions: Vec<String> = r.actions.iter().map(|a| a.to_string()).collect();
+    let cols: Vec<(&str, ArrayRef)> = vec![
+        ("task", one(task.name())),
+        ("camera", one(camera)),
+        ("return", Arc::new(Float64Array::from_iter_values([r.ret]))),
+        ("method", one(r.method())),
+        ("budget", one(&r.budget())),
+        ("decisions", count(r.actions.len())),
+        ("action_repeat", count(repeat)),
+        ("horizon", count(r.actions.len() * repeat)),
+        ("actions", one(&actions.join(","))),
     ];
     crate::io::parquet::write_parquet(path, &RecordBatch::try_from_iter(cols)?, metadata)
 }
@@ -226,7 +276,7 @@ pub fn read_curves(path: &Path) -> Result<Vec<CurveRow>> {
 }
 
 /// The paper's learning-curve figure: mean, standard-error band and min-max band per source.
-pub fn plot_curves(path: &Path, title: &str, rows: &[CurveRow], cfg: &NfqConfig) -> Result<()> {
+pub fn plot_curves(path: &Path, title: &str, rows: &[CurveRow], cfg: &NfqConfig, optimal: Option<f64>) -> Result<()> {
     let bands: Vec<crate::io::plot::Band> = epoch_stats(rows, cfg)
         .into_iter()
         .map(|(s, v)| crate::io::plot::Band {
@@ -237,5 +287,6 @@ pub fn plot_curves(path: &Path, title: &str, rows: &[CurveRow], cfg: &NfqConfig)
             outer: v.iter().map(|x| (x.min, x.max)).collect(),
         })
         .collect();
-    crate::io::plot::bands(path, title, "epoch", "greedy return", &bands)
+    let levels: Vec<(&str, f64)> = optimal.map(|o| ("optimal (beam search)", o)).into_iter().collect();
+    crate::io::plot::bands(path, title, "epoch", "greedy return", &bands, &levels)
 }

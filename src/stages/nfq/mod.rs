@@ -24,14 +24,16 @@ use crate::model::encoder::{Encoder, EncoderShape};
 use crate::stage::{Ctx, PipelineFile, Stage, Summary};
 use crate::stages::encode;
 use algorithm::{EpochResult, NfqConfig};
-use curves::{plot_curves, report_markdown, summarise, write_curves, write_epochs};
+use curves::{plot_curves, report_markdown, summarise, write_curves, write_epochs, write_optimal};
+use optimal::Reference;
 use serde::Deserialize;
 
 pub mod algorithm;
 pub mod curves;
 pub mod env;
+pub mod optimal;
 
-pub use curves::{CURVES, CURVES_PNG, CurveRow, EPOCHS, QNETS, SUMMARY, SourceSummary, read_curves};
+pub use curves::{CURVES, CURVES_PNG, CurveRow, EPOCHS, OPTIMAL, QNETS, SUMMARY, SourceSummary, read_curves};
 pub use env::{TaskEnv, View};
 
 /// Mean and std (floored) of each column of row-major `rows` with `d` columns, skipping rows
@@ -126,10 +128,23 @@ pub fn nfq(
         indicatif::ProgressBar::hidden()
     };
     let next = AtomicUsize::new(0);
-    let results: Vec<Result<Vec<(usize, algorithm::QNet, Vec<EpochResult>)>>> = std::thread::scope(|scope| {
+    let (decisions, repeat) = cfg.decisions(task);
+    let width = cfg.optimal_width.unwrap_or(task.optimal_width());
+    type Trials = Vec<(usize, algorithm::QNet, Vec<EpochResult>)>;
+    let (reference, results): (Result<Option<Reference>>, Vec<Result<Trials>>) = std::thread::scope(|scope| {
+        // The optimal reference searches beside the trials (one core's work for seconds).
+        let reference = scope.spawn(|| -> Result<Option<Reference>> {
+            if width == 0 {
+                return Ok(None);
+            }
+            let mut r = optimal::beam_search(task, decisions, repeat, width, cfg.optimal_cell)?;
+            // The return NFQ's own episode would see: the sequence replayed without restarts.
+            r.ret = optimal::replay(task, repeat, &r.actions)?;
+            Ok(Some(r))
+        });
         let handles: Vec<_> = (0..workers.clamp(1, jobs.len()))
             .map(|_| {
-                scope.spawn(|| -> Result<Vec<(usize, algorithm::QNet, Vec<EpochResult>)>> {
+                scope.spawn(|| -> Result<Trials> {
                     let mut sim = Simulator::with_camera(task, &camera, trained.shape.image_size)?;
                     let mut done = Vec::new();
                     loop {
@@ -154,8 +169,10 @@ pub fn nfq(
                 })
             })
             .collect();
-        handles.into_iter().map(|h| h.join().expect("nfq worker panicked")).collect()
+        let results = handles.into_iter().map(|h| h.join().expect("nfq worker panicked")).collect();
+        (reference.join().expect("optimal reference search panicked"), results)
     });
+    let reference = reference?;
     bar.finish_and_clear();
     let mut by_job: Vec<Option<(algorithm::QNet, Vec<EpochResult>)>> = (0..jobs.len()).map(|_| None).collect();
     for r in results {
@@ -172,8 +189,8 @@ pub fn nfq(
         }
         rows.extend(res.into_iter().map(|result| CurveRow { source: source.clone(), trial: *trial, result }));
     }
-    let summary = summarise(&rows, &cfg);
-    let markdown = report_markdown(task, &camera, &cfg, &summary);
+    let summary = summarise(&rows, &cfg, reference.as_ref().map(|r| r.ret));
+    let markdown = report_markdown(task, &camera, &cfg, &summary, reference.as_ref());
     let metadata = serde_json::json!({
         "format": "pve-nfq/1",
         "task": task,
@@ -189,11 +206,14 @@ pub fn nfq(
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     write_curves(&out.join(CURVES), &rows, &[("pve".into(), metadata.clone())])?;
     write_epochs(&out.join(EPOCHS), &rows, &cfg, &[("pve".into(), metadata.clone())])?;
+    if let Some(r) = &reference {
+        write_optimal(&out.join(OPTIMAL), task, &camera, r, repeat, &[("pve".into(), metadata.clone())])?;
+    }
     let mut qmeta = HashMap::from([("pve".to_string(), metadata)]);
-    let (decisions, repeat) = cfg.decisions(task);
     qmeta.insert("scale".into(), (decisions * repeat).to_string());
     crate::io::safetensors::save_safetensors(&out.join(QNETS), &qnets, qmeta)?;
-    plot_curves(&out.join(CURVES_PNG), &format!("NFQ on {task} ({camera} camera)"), &rows, &cfg)?;
+    let title = format!("NFQ on {task} ({camera} camera)");
+    plot_curves(&out.join(CURVES_PNG), &title, &rows, &cfg, reference.as_ref().map(|r| r.ret))?;
     crate::io::atomic::write_bytes(&out.join(SUMMARY), &markdown)?;
     Ok(NfqReport { rows, summary, markdown, seconds: start.elapsed().as_secs_f64() })
 }
