@@ -149,3 +149,42 @@ fn synthetic_episodes(size: usize, steps: usize, n: usize) -> Vec<crate::data::e
         })
         .collect()
 }
+
+/// NFQ's Q-network fit: full-batch Rprop of the 2 x 250 sigmoid network (10 inputs, 3
+/// actions) over `transitions` synthetic transitions for `epochs` epochs, `rounds` times after
+/// a warm-up fit; the median of transition-passes/s (transitions x epochs / seconds). The same
+/// fit and data as `bench/torch_nfq_fit.py`.
+pub fn nfq_bench(transitions: usize, epochs: usize, rounds: usize) -> Result<String> {
+    use crate::stages::nfq::algorithm::{QNet, Transition, fit};
+    anyhow::ensure!(
+        transitions >= 1 && epochs >= 1 && rounds >= 1,
+        "transitions, epochs and rounds must be at least 1"
+    );
+    let (d, actions) = (10, 3);
+    let batch: Vec<Transition> = (0..transitions)
+        .map(|i| Transition {
+            state: (0..d).map(|j| ((i * 7 + j * 3) % 17) as f32 / 17.0).collect(),
+            action: i % actions,
+            rescaled: 0.0,
+            next: vec![0.0; d],
+            terminal: true,
+        })
+        .collect();
+    // Targets in Q units; the network fits Q / scale (scale 1 here, as the PyTorch script).
+    let targets: Vec<f64> = (0..transitions).map(|i| -((i % 50) as f64) / 100.0).collect();
+    let mut rates = Vec::new();
+    let mut loss = 0.0;
+    for r in 0..=rounds {
+        let mut q = QNet::new(d, 250, 2, actions, 1.0, 0)?;
+        let t = Instant::now();
+        loss = fit(&mut q, &batch, &targets, epochs)?;
+        if r > 0 {
+            rates.push((transitions * epochs) as f64 / t.elapsed().as_secs_f64());
+        }
+    }
+    Ok(format!(
+        "nfq fit, {transitions} transitions x {epochs} epochs, {} threads: median {:.0} transition-passes/s over {rounds} fits (loss {loss:.4})\n",
+        rayon::current_num_threads(),
+        crate::stats::median(rates)
+    ))
+}

@@ -249,6 +249,18 @@ enum BenchCmd {
         #[arg(long)]
         workers: Option<usize>,
     },
+    /// NFQ's Q-network fit (full-batch Rprop, 2 x 250 sigmoid units) in transition-passes/s.
+    Nfq {
+        /// Transitions in the batch.
+        #[arg(long, default_value_t = 3000)]
+        transitions: usize,
+        /// Rprop epochs per fit.
+        #[arg(long, default_value_t = 30)]
+        epochs: usize,
+        /// Timed fits (after one warm-up fit); the median is reported.
+        #[arg(long, default_value_t = 5)]
+        rounds: usize,
+    },
     /// Training-step throughput (forward + backward + Adam) in images/s and GFLOP/s.
     Train {
         /// Image side in pixels.
@@ -378,6 +390,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Bench(BenchCmd::Train { size, steps, batch, alpha }) => {
             print!("{}", pve::bench::train_bench(size, steps, batch, alpha)?);
+            Ok(())
+        }
+        Command::Bench(BenchCmd::Nfq { transitions, epochs, rounds }) => {
+            print!("{}", pve::bench::nfq_bench(transitions, epochs, rounds)?);
             Ok(())
         }
         Command::Bench(BenchCmd::Collect { data, workers }) => {

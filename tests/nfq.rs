@@ -250,3 +250,15 @@ fn the_optimal_reference_is_the_best_sequence_on_a_short_horizon() {
     let narrow = optimal::beam_search(Task::Pendulum, 4, 4, 2, 0.05).unwrap();
     assert!(narrow.ret <= best + 1e-9 && narrow.budget().contains("width 2"));
 }
+
+#[test]
+fn bench_nfq_reports_the_fit_throughput() {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_pve"))
+        .args(["bench", "nfq", "--transitions", "600", "--epochs", "2", "--rounds", "1"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8_lossy(&out.stdout);
+    let rate: f64 = text.split("median ").nth(1).and_then(|t| t.split(' ').next()).unwrap().parse().unwrap();
+    assert!(rate > 0.0 && text.contains("600 transitions x 2 epochs"), "{text}");
+}

@@ -48,14 +48,18 @@ fn exp(x: f32) -> f32 {
     // Adding and subtracting 1.5 * 2^23 rounds to the nearest integer (no rounding instruction
     // needed, so plain SSE2 vectorises it too).
     const ROUND: f32 = 12_582_912.0;
-    let x = x.clamp(-87.3, 87.3);
-    let n = (x * LOG2E + ROUND) - ROUND;
+    let x = x.max(-87.3).min(87.3);
+    let t = x * LOG2E + ROUND;
+    // t's low mantissa bits now hold n itself: the integer read without a (saturating, so
+    // scalar) float-to-int conversion.
+    let k = t.to_bits().wrapping_sub(ROUND.to_bits());
+    let n = t - ROUND;
     let r = x - n * LN2_HI - n * LN2_LO;
     let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r + 1.666_666_5e-1)
         * r
         + 5.000_000_1e-1;
     let e_r = p * r * r + r + 1.0;
-    e_r * f32::from_bits(((n as i32 + 127) as u32) << 23)
+    e_r * f32::from_bits(k.wrapping_add(127) << 23)
 }
 
 #[cfg(test)]

@@ -8,9 +8,14 @@
 //! per core.
 
 use rand::Rng;
+use rayon::prelude::*;
 
 use crate::kernels::gemm::matmul;
 use crate::kernels::sigmoid::TINY;
+
+/// Rows per chunk of a gradient (see [`Mlp::gradient`]); the probe's batches (256) are one
+/// chunk.
+pub const CHUNK: usize = 512;
 
 /// The nonlinearity after every layer but the last (which is linear).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -83,7 +88,10 @@ impl Mlp {
         for l in 0..self.layers() {
             let (fan_in, fan_out) = (self.sizes[l], self.sizes[l + 1]);
             let input = if l == 0 { x } else { &outs[l - 1] };
-            let mut z: Vec<f32> = (0..n).flat_map(|_| self.biases[l].iter().copied()).collect();
+            let mut z: Vec<f32> = Vec::with_capacity(n * fan_out);
+            for _ in 0..n {
+                z.extend_from_slice(&self.biases[l]);
+            }
             matmul(n, fan_out, fan_in, &mut z, true, input, fan_in, 1, &self.weights[l], fan_out, 1);
             if l + 1 < self.layers() {
                 self.activation.apply(&mut z);
@@ -100,19 +108,55 @@ impl Mlp {
 
     /// The mean squared error over all n x d_out entries and its gradient.
     pub fn mse_gradient(&self, x: &[f32], y: &[f32], n: usize) -> (f32, Gradients) {
-        self.gradient(x, n, |pred| {
-            assert_eq!(y.len(), pred.len());
-            let count = pred.len() as f32;
+        assert_eq!(y.len(), n * self.sizes[self.layers()]);
+        let count = y.len() as f32;
+        self.gradient(x, n, |first, pred| {
+            let y = &y[first * self.sizes[self.layers()]..][..pred.len()];
             let loss = pred.iter().zip(y).map(|(p, t)| (p - t) * (p - t)).sum::<f32>() / count;
             (loss, pred.iter().zip(y).map(|(p, t)| 2.0 * (p - t) / count).collect())
         })
     }
 
-    /// A loss of the predictions and its gradient in the parameters: `loss` maps the n x d_out
-    /// predictions to the loss and its gradient in them.
-    pub fn gradient(&self, x: &[f32], n: usize, loss: impl FnOnce(&[f32]) -> (f32, Vec<f32>)) -> (f32, Gradients) {
-        let outs = self.activations(x, n);
-        let (value, mut dz) = loss(&outs[self.layers() - 1]);
+    /// A loss of the predictions and its gradient in the parameters. The loss is a sum over
+    /// rows: `loss(first, pred)` gets the predictions of rows `first..` and returns their
+    /// part of the loss and its gradient in them.
+    ///
+    /// Rows run in chunks of [`CHUNK`], in parallel, each chunk forward and backward while its
+    /// activations are in the core's cache; the chunks' losses and gradients are summed in
+    /// chunk order. The chunks are fixed by `n`, so the bits do not depend on the thread count.
+    pub fn gradient(
+        &self,
+        x: &[f32],
+        n: usize,
+        loss: impl Fn(usize, &[f32]) -> (f32, Vec<f32>) + Sync,
+    ) -> (f32, Gradients) {
+        assert!(n >= 1, "a gradient needs at least one row");
+        let d_in = self.sizes[0];
+        let chunk = |&(a, b): &(usize, usize)| {
+            let x = &x[a * d_in..b * d_in];
+            let outs = self.activations(x, b - a);
+            let (value, dz) = loss(a, &outs[self.layers() - 1]);
+            (value, self.backward(x, b - a, &outs, dz))
+        };
+        let chunks: Vec<(usize, usize)> = (0..n).step_by(CHUNK).map(|a| (a, (a + CHUNK).min(n))).collect();
+        // One chunk (the probe's batches, NFQ's first epochs) runs on the calling thread: handing
+        // it to the pool would only add a round trip.
+        let parts: Vec<(f32, Gradients)> =
+            if chunks.len() > 1 { chunks.par_iter().map(chunk).collect() } else { chunks.iter().map(chunk).collect() };
+        let mut parts = parts.into_iter();
+        let (mut value, mut total) = parts.next().expect("at least one chunk");
+        for (v, p) in parts {
+            value += v;
+            for (t, p) in total.weights.iter_mut().chain(&mut total.biases).zip(p.weights.iter().chain(&p.biases)) {
+                t.iter_mut().zip(p).for_each(|(t, p)| *t += p);
+            }
+        }
+        (value, total)
+    }
+
+    /// The gradient of one chunk of rows, from its activations `outs` and the loss's gradient
+    /// `dz` at its predictions.
+    fn backward(&self, x: &[f32], n: usize, outs: &[Vec<f32>], mut dz: Vec<f32>) -> Gradients {
         // dz: the gradient at the current layer's pre-activation, walked from the top down.
         let mut grads = Gradients { weights: vec![Vec::new(); self.layers()], biases: vec![Vec::new(); self.layers()] };
         for l in (0..self.layers()).rev() {
@@ -135,7 +179,7 @@ impl Mlp {
                 dz = dh;
             }
         }
-        (value, grads)
+        grads
     }
 
     /// Every parameter slice (weights and bias of each layer), in the order of
@@ -166,7 +210,7 @@ mod tests {
         let mut net = Mlp::new(&[2, 16, 16, 3], Activation::Sigmoid, &mut rng);
         net.weights.iter_mut().flatten().for_each(|w| *w *= 400.0);
         let x: Vec<f32> = (0..40).map(|i| (i as f32 - 20.0) * 0.3).collect();
-        let (_, g) = net.gradient(&x, 20, |p| (0.0, p.iter().map(|v| v * 1e-3).collect()));
+        let (_, g) = net.gradient(&x, 20, |_, p| (0.0, p.iter().map(|v| v * 1e-3).collect()));
         let outs = net.activations(&x, 20);
         assert!(outs.iter().flatten().any(|&a| a == 0.0), "the test should saturate some units");
         assert!(outs.iter().flatten().chain(g.slices().into_iter().flatten()).all(|v| !v.is_subnormal()));
@@ -181,9 +225,10 @@ mod tests {
         let n = 7;
         let x: Vec<f32> = (0..n * 3).map(|i| ((i * 37 % 11) as f32 - 5.0) / 4.0).collect();
         let mask: Vec<f32> = (0..n * 2).map(|i| (i % 3 == 0) as u8 as f32).collect();
-        let (loss, g) = net.gradient(&x, n, |p| {
-            let loss = p.iter().zip(&mask).map(|(p, m)| m * (p - 0.5) * (p - 0.5)).sum::<f32>() / n as f32;
-            (loss, p.iter().zip(&mask).map(|(p, m)| 2.0 * m * (p - 0.5) / n as f32).collect())
+        let (loss, g) = net.gradient(&x, n, |first, p| {
+            let mask = &mask[first * 2..][..p.len()];
+            let loss = p.iter().zip(mask).map(|(p, m)| m * (p - 0.5) * (p - 0.5)).sum::<f32>() / n as f32;
+            (loss, p.iter().zip(mask).map(|(p, m)| 2.0 * m * (p - 0.5) / n as f32).collect())
         });
 
         let dev = Device::Cpu;

@@ -242,13 +242,14 @@ pub fn fit(q: &mut QNet, batch: &[Transition], targets: &[f64], epochs: usize) -
     let mut rprop = Rprop::new(&q.net, STEP0);
     let mut loss_value = 0.0;
     for _ in 0..epochs {
-        let (loss, grads) = q.net.gradient(&x, n, |pred| {
+        let (loss, grads) = q.net.gradient(&x, n, |first, pred| {
             let mut d = vec![0.0; pred.len()];
             let mut loss = 0.0;
-            for &(j, y) in &y {
-                let err = pred[j] - y;
+            for (i, row) in d.chunks_mut(n_actions).enumerate() {
+                let (j, y) = y[first + i];
+                let err = pred[j - (first * n_actions)] - y;
                 loss += err * err;
-                d[j] = 2.0 * err / n as f32;
+                row[j % n_actions] = 2.0 * err / n as f32;
             }
             (loss / n as f32, d)
         });

@@ -1,0 +1,52 @@
+"""pve's NFQ fit against PyTorch's on this machine, alternated, medians.
+
+Each round runs `pve bench nfq` and `bench/torch_nfq_fit.py` (2 threads) once per batch size,
+one after the other, so a slow spell of the machine hits both alike. Prints every run's
+transition-passes/s, then per size the medians and pve's ratio to PyTorch (median of the
+per-round ratios, and its range).
+
+    python3 bench/compare_nfq.py --torch-python /path/to/venv/bin/python --rounds 5 --transitions 3000 15000
+"""
+import argparse
+import re
+import statistics
+import subprocess
+import sys
+
+
+def passes_per_s(cmd):
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+    m = re.search(r"median ([0-9.]+) transition-passes/s", out)
+    if not m:
+        sys.exit(f"no 'transition-passes/s' in the output of {' '.join(cmd)}:\n{out}")
+    return float(m.group(1))
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--pve", default="target/release/pve")
+    ap.add_argument("--torch-python", default=sys.executable)
+    ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--transitions", type=int, nargs="+", default=[3000, 15000])
+    args = ap.parse_args()
+    runs = {}
+    for r in range(args.rounds):
+        for n in args.transitions:
+            size = ["--transitions", str(n), "--rounds", "3"]
+            row = {
+                "pve": passes_per_s([args.pve, "bench", "nfq", *size]),
+                "torch": passes_per_s([args.torch_python, "bench/torch_nfq_fit.py", "--threads", "2", *size]),
+            }
+            runs.setdefault(n, []).append(row)
+            print(f"round {r + 1}, {n} transitions: " + ", ".join(f"{k} {v:.0f}" for k, v in row.items()), flush=True)
+    for n, rows in runs.items():
+        ratios = [row["pve"] / row["torch"] for row in rows]
+        print(
+            f"{n} transitions, {len(rows)} rounds, median transition-passes/s: pve "
+            f"{statistics.median(r['pve'] for r in rows):.0f}, torch {statistics.median(r['torch'] for r in rows):.0f}; "
+            f"pve / torch: median {statistics.median(ratios):.2f}x (range {min(ratios):.2f}-{max(ratios):.2f})"
+        )
+
+
+if __name__ == "__main__":
+    main()
