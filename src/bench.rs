@@ -177,7 +177,7 @@ pub fn nfq_bench(transitions: usize, epochs: usize, rounds: usize) -> Result<Str
     for r in 0..=rounds {
         let mut q = QNet::new(d, 250, 2, actions, 1.0, 0)?;
         let t = Instant::now();
-        loss = fit(&mut q, &batch, &targets, epochs)?;
+        loss = fit(&mut q, &batch, &targets, epochs, (0.01, 1.0))?;
         if r > 0 {
             rates.push((transitions * epochs) as f64 / t.elapsed().as_secs_f64());
         }

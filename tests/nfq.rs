@@ -126,7 +126,7 @@ fn fit_reduces_the_error_on_the_taken_actions_only() {
             .sum::<f64>()
     };
     let before = err(&q);
-    algorithm::fit(&mut q, &batch, &targets, 200).unwrap();
+    algorithm::fit(&mut q, &batch, &targets, 200, (0.01, 1.0)).unwrap();
     let after = err(&q);
     assert!(after < 0.05 * before && after < 0.01, "squared error {before} -> {after}");
 
@@ -139,7 +139,7 @@ fn fit_reduces_the_error_on_the_taken_actions_only() {
     };
     let hidden = |q: &QNet| q.net.weights[0].clone();
     let (w0, b0, h0) = (out(&q).0, out(&q).1, hidden(&q));
-    algorithm::fit(&mut q, &on0, &targets, 20).unwrap();
+    algorithm::fit(&mut q, &on0, &targets, 20, (0.01, 1.0)).unwrap();
     let (w1, b1) = out(&q);
     for r in 0..16 {
         assert_ne!(w0[r][0], w1[r][0], "action 0's weights are fitted");
@@ -171,6 +171,16 @@ fn bad_nfq_settings_are_named() {
     assert!(bad.validate().unwrap_err().to_string().contains("nfq.epsilon"));
     let bad = NfqConfig { horizon: Some(2), action_repeat: Some(4), ..Default::default() };
     assert!(bad.validate().unwrap_err().to_string().contains("nfq.horizon"));
+    let bad = NfqConfig { cost: "pain".into(), ..Default::default() };
+    let e = bad.validate().unwrap_err().to_string();
+    assert!(e.contains("nfq.cost") && e.contains("pain") && e.contains("goal"), "{e}");
+    let bad = NfqConfig { goal_angle: 4.0, ..Default::default() };
+    let e = bad.validate().unwrap_err().to_string();
+    assert!(e.contains("nfq.goal_angle") && e.contains("inside the state space"), "{e}");
+    let bad = NfqConfig { trials: 0, ..Default::default() };
+    assert!(bad.validate().unwrap_err().to_string().contains("nfq.trials"));
+    let bad = NfqConfig { rprop_step0: 2.0, rprop_step_max: 1.0, ..Default::default() };
+    assert!(bad.validate().unwrap_err().to_string().contains("nfq.rprop_step0"));
     // A repeat alone is fine: the horizon comes from the task.
     let ok = NfqConfig { action_repeat: Some(2), ..Default::default() }.resolve(Task::Pendulum);
     ok.validate().unwrap();
@@ -261,4 +271,27 @@ fn bench_nfq_reports_the_fit_throughput() {
     let text = String::from_utf8_lossy(&out.stdout);
     let rate: f64 = text.split("median ").nth(1).and_then(|t| t.split(' ').next()).unwrap().parse().unwrap();
     assert!(rate > 0.0 && text.contains("600 transitions x 2 epochs"), "{text}");
+}
+
+#[test]
+fn the_goal_cost_is_zero_only_in_the_goal_region() {
+    use pve::data::sim::Simulator;
+    use pve::stages::nfq::{TaskEnv, View};
+    let cfg = NfqConfig { cost: "goal".into(), goal_cost: 0.01, ..Default::default() }.resolve(Task::Pendulum);
+    let mut sim = Simulator::headless(Task::Pendulum).unwrap();
+    let mut env = TaskEnv::new(&mut sim, View::TrueState, &cfg, (vec![0.0; 3], vec![1.0; 3]));
+    assert!((env.max_cost() - 100.0 * 0.01).abs() < 1e-12, "the clamp follows the cost");
+    env.reset().unwrap();
+    let hanging = env.step(1).unwrap(); // no torque: still hanging, 4 control steps outside the goal
+    assert!((hanging.rescaled + 4.0 * 0.01).abs() < 1e-12, "{}", hanging.rescaled);
+    assert!(hanging.reward < 0.1, "the task's own reward is still reported: {}", hanging.reward);
+    env.sim.reset(&[0.0], &[0.0]); // balanced upright: in the goal region
+    assert_eq!(env.step(1).unwrap().rescaled, 0.0);
+    // The paper's reading: 1 - reward per control step.
+    let paper = NfqConfig::default().resolve(Task::Pendulum);
+    let mut sim = Simulator::headless(Task::Pendulum).unwrap();
+    let mut env = TaskEnv::new(&mut sim, View::TrueState, &paper, (vec![0.0; 3], vec![1.0; 3]));
+    env.reset().unwrap();
+    let o = env.step(1).unwrap();
+    assert!((o.rescaled - (o.reward - 4.0)).abs() < 1e-12);
 }

@@ -127,6 +127,17 @@ impl Task {
         }
     }
 
+    /// Whether a state is in the task's goal region (NFQ's `cost = "goal"`): the pole within
+    /// `angle` of upright (the cart-pole's cart also within 0.5 of the centre); the ball in
+    /// the cup.
+    pub fn in_goal(self, qpos: &[f64], angle: f64) -> bool {
+        match self {
+            Task::Pendulum => qpos[0].cos() >= angle.cos(),
+            Task::Cartpole => qpos[1].cos() >= angle.cos() && qpos[0].abs() < 0.5,
+            Task::BallInCup => self.reward(qpos, &[]) > 0.0,
+        }
+    }
+
     /// How far a state is from the rewarded region, for planners that need a direction where
     /// the reward is flat: ball in cup's reward is 0 until the catch, so this is the ball's
     /// distance to the middle of the cup's inside; the pendulum's and cart-pole's rewards are

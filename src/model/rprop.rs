@@ -9,30 +9,32 @@ use crate::model::mlp::{Gradients, Mlp};
 const UP: f32 = 1.2;
 const DOWN: f32 = 0.5;
 const STEP_MIN: f32 = 1e-6;
-const STEP_MAX: f32 = 1.0;
 
 pub struct Rprop {
     step: Vec<Vec<f32>>,
     prev: Vec<Vec<f32>>,
+    step_max: f32,
 }
 
 impl Rprop {
-    /// Every step size starts at `step0`.
-    pub fn new(net: &Mlp, step0: f32) -> Rprop {
+    /// Every step size starts at `step0` and stays at most `step_max`.
+    pub fn new(net: &Mlp, step0: f32, step_max: f32) -> Rprop {
         let lens: Vec<usize> = net.weights.iter().zip(&net.biases).flat_map(|(w, b)| [w.len(), b.len()]).collect();
         Rprop {
             step: lens.iter().map(|&n| vec![step0; n]).collect(),
             prev: lens.iter().map(|&n| vec![0.0; n]).collect(),
+            step_max,
         }
     }
 
     pub fn step(&mut self, net: &mut Mlp, g: &Gradients) {
+        let step_max = self.step_max;
         for (((w, g), s), p) in net.params_mut().into_iter().zip(g.slices()).zip(&mut self.step).zip(&mut self.prev) {
             for (((w, &g), s), p) in w.iter_mut().zip(g).zip(s.iter_mut()).zip(p.iter_mut()) {
                 let mut g = g;
                 let sign = g * *p;
                 if sign > 0.0 {
-                    *s = (*s * UP).min(STEP_MAX);
+                    *s = (*s * UP).min(step_max);
                 } else if sign < 0.0 {
                     *s = (*s * DOWN).max(STEP_MIN);
                     g = 0.0;

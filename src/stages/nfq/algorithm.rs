@@ -36,6 +36,10 @@ pub trait Env {
     fn horizon(&self) -> usize;
     /// Largest magnitude of an episode's rescaled return (the clamp and scale H).
     fn max_cost(&self) -> f64;
+    /// Whether an episode's last transition is terminal.
+    fn horizon_terminal(&self) -> bool {
+        true
+    }
     /// Starts an episode from the task's control start; returns the first state.
     fn reset(&mut self) -> Result<Vec<f32>>;
     /// Applies a discrete action for one decision.
@@ -88,6 +92,21 @@ pub struct NfqConfig {
     pub epsilon: f64,
     /// 1 = no discounting (the paper); kept as an option.
     pub discount: f64,
+    /// What the Q-function learns to minimise: "reward" (the paper's reading: `1 - reward` per
+    /// control step) or "goal" (Riedmiller's NFQ: `goal_cost` per control step outside the
+    /// task's goal region, 0 inside).
+    pub cost: String,
+    /// The goal region's half-width: the pole's angle from upright, in radians (ball in cup:
+    /// the ball in the cup, whatever this is).
+    pub goal_angle: f64,
+    /// Cost per control step outside the goal region (`cost = "goal"`).
+    pub goal_cost: f64,
+    /// Whether an episode's last transition is terminal (its target is its own cost). The
+    /// state holds no time, so with `discount` < 1 the horizon is better left out (false).
+    pub horizon_terminal: bool,
+    /// Rprop's initial and largest step size (Riedmiller's usual: 0.1 and 50).
+    pub rprop_step0: f64,
+    pub rprop_step_max: f64,
     /// Beam width of the optimal reference's search (`optimal.rs`; default: the task's, 0 =
     /// no reference).
     pub optimal_width: Option<usize>,
@@ -113,9 +132,18 @@ impl Default for NfqConfig {
             discount: 1.0,
             optimal_width: None,
             optimal_cell: 0.05,
+            cost: "reward".into(),
+            goal_angle: 0.3,
+            goal_cost: 0.01,
+            horizon_terminal: true,
+            rprop_step0: 0.01,
+            rprop_step_max: 1.0,
         }
     }
 }
+
+/// The cost formulations NFQ knows (`NfqConfig::cost`).
+pub const COSTS: [&str; 2] = ["reward", "goal"];
 
 /// The state sources the nfq stage knows.
 pub const SOURCES: [&str; 3] = ["trained", "random", "true_state"];
@@ -156,6 +184,24 @@ impl NfqConfig {
         ensure!((0.0..=1.0).contains(&self.epsilon), "nfq.epsilon = {}: expected 0 to 1", self.epsilon);
         ensure!(self.discount > 0.0 && self.discount <= 1.0, "nfq.discount = {}: expected (0, 1]", self.discount);
         ensure!(self.optimal_cell > 0.0, "nfq.optimal_cell = {}: expected > 0", self.optimal_cell);
+        ensure!(
+            COSTS.contains(&self.cost.as_str()),
+            "nfq.cost: unknown cost '{}', expected one of {}",
+            self.cost,
+            COSTS.join(", ")
+        );
+        ensure!(
+            self.goal_angle > 0.0 && self.goal_angle < std::f64::consts::PI,
+            "nfq.goal_angle = {}: the goal region must lie inside the state space, expected 0 < angle < pi",
+            self.goal_angle
+        );
+        ensure!(self.goal_cost > 0.0 && self.goal_cost <= 1.0, "nfq.goal_cost = {}: expected (0, 1]", self.goal_cost);
+        ensure!(
+            self.rprop_step0 > 0.0 && self.rprop_step_max >= self.rprop_step0,
+            "nfq.rprop_step0 = {} and nfq.rprop_step_max = {}: expected 0 < step0 <= step_max",
+            self.rprop_step0,
+            self.rprop_step_max
+        );
         Ok(())
     }
 }
@@ -228,8 +274,7 @@ pub fn targets(q: &QNet, batch: &[Transition], discount: f64, max_cost: f64) -> 
 /// Full-batch iRprop- on the squared error of Q(s, a) / scale against target / scale (the
 /// taken action's output only); the step sizes restart at every fit, the weights do not (warm
 /// start).
-pub fn fit(q: &mut QNet, batch: &[Transition], targets: &[f64], epochs: usize) -> Result<f64> {
-    const STEP0: f32 = 0.01;
+pub fn fit(q: &mut QNet, batch: &[Transition], targets: &[f64], epochs: usize, steps: (f64, f64)) -> Result<f64> {
     let n = batch.len();
     let x: Vec<f32> = batch.iter().flat_map(|t| t.state.iter().copied()).collect();
     let n_actions = *q.net.sizes.last().unwrap();
@@ -239,7 +284,7 @@ pub fn fit(q: &mut QNet, batch: &[Transition], targets: &[f64], epochs: usize) -
         .enumerate()
         .map(|(i, (t, y))| (i * n_actions + t.action, (y / q.scale) as f32))
         .collect();
-    let mut rprop = Rprop::new(&q.net, STEP0);
+    let mut rprop = Rprop::new(&q.net, steps.0 as f32, steps.1 as f32);
     let mut loss_value = 0.0;
     for _ in 0..epochs {
         let (loss, grads) = q.net.gradient(&x, n, |first, pred| {
@@ -293,7 +338,7 @@ pub fn episode(env: &mut dyn Env, q: &QNet, epsilon: f64, rng: &mut ChaCha8Rng) 
         };
         let o = env.step(a)?;
         ret += o.reward;
-        let terminal = t + 1 == env.horizon();
+        let terminal = t + 1 == env.horizon() && env.horizon_terminal();
         out.push(Transition { state: s, action: a, rescaled: o.rescaled, next: o.state.clone(), terminal });
         s = o.state;
     }
@@ -322,7 +367,7 @@ pub fn run_trial(
         let fit_start = std::time::Instant::now();
         for _ in 0..cfg.iterations {
             let t = targets(&q, &batch, cfg.discount, env.max_cost())?;
-            loss = fit(&mut q, &batch, &t, cfg.fit_epochs)?;
+            loss = fit(&mut q, &batch, &t, cfg.fit_epochs, (cfg.rprop_step0, cfg.rprop_step_max))?;
         }
         fit_seconds += fit_start.elapsed().as_secs_f64();
         let (eval, ret) = episode(env, &q, 0.0, &mut rng)?;

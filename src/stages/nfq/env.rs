@@ -27,6 +27,9 @@ pub struct TaskEnv<'a> {
     std: Vec<f32>,
     prev_sp: Vec<f32>,
     frames: Vec<u8>,
+    /// `cost = "goal"`: (goal_angle, goal_cost); None: the paper's `1 - reward`.
+    goal: Option<(f64, f64)>,
+    horizon_terminal: bool,
 }
 
 impl<'a> TaskEnv<'a> {
@@ -45,6 +48,8 @@ impl<'a> TaskEnv<'a> {
             std: stats.1,
             prev_sp: Vec::new(),
             frames: Vec::new(),
+            goal: (cfg.cost == "goal").then_some((cfg.goal_angle, cfg.goal_cost)),
+            horizon_terminal: cfg.horizon_terminal,
         }
     }
 
@@ -78,7 +83,10 @@ impl Env for TaskEnv<'_> {
         self.decisions
     }
     fn max_cost(&self) -> f64 {
-        (self.decisions * self.repeat) as f64
+        (self.decisions * self.repeat) as f64 * self.goal.map_or(1.0, |(_, c)| c)
+    }
+    fn horizon_terminal(&self) -> bool {
+        self.horizon_terminal
     }
 
     fn reset(&mut self) -> Result<Vec<f32>> {
@@ -98,11 +106,15 @@ impl Env for TaskEnv<'_> {
     }
 
     fn step(&mut self, action: usize) -> Result<Outcome> {
-        let mut reward = 0.0;
+        let (mut reward, mut cost) = (0.0, 0.0);
         let render = matches!(self.view, View::Encoder { .. });
         for i in 0..self.repeat {
             self.sim.step(&self.actions[action]);
-            reward += self.task.reward(self.sim.qpos(), self.sim.qvel());
+            let r = self.task.reward(self.sim.qpos(), self.sim.qvel());
+            reward += r;
+            if let Some((angle, c)) = self.goal {
+                cost += if self.task.in_goal(self.sim.qpos(), angle) { 0.0 } else { c };
+            }
             // Only the last two frames of the decision make its state.
             if render && i + 2 >= self.repeat {
                 self.sim.render_into(&mut self.frames)?;
@@ -120,6 +132,8 @@ impl Env for TaskEnv<'_> {
                 [now, sv].concat()
             }
         };
-        Ok(Outcome { state: self.standardise(state), reward, rescaled: reward - self.repeat as f64 })
+        // The paper's reading: the reward shifted to be non-positive, `reward - 1` per step.
+        let rescaled = if self.goal.is_some() { -cost } else { reward - self.repeat as f64 };
+        Ok(Outcome { state: self.standardise(state), reward, rescaled })
     }
 }
