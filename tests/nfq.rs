@@ -177,6 +177,9 @@ fn bad_nfq_settings_are_named() {
     let bad = NfqConfig { goal_angle: 4.0, ..Default::default() };
     let e = bad.validate().unwrap_err().to_string();
     assert!(e.contains("nfq.goal_angle") && e.contains("inside the state space"), "{e}");
+    let bad = NfqConfig { input_scaling: "unit".into(), ..Default::default() };
+    let e = bad.validate().unwrap_err().to_string();
+    assert!(e.contains("nfq.input_scaling") && e.contains("shared"), "{e}");
     let bad = NfqConfig { trials: 0, ..Default::default() };
     assert!(bad.validate().unwrap_err().to_string().contains("nfq.trials"));
     let bad = NfqConfig { rprop_step0: 2.0, rprop_step_max: 1.0, ..Default::default() };

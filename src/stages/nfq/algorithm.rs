@@ -104,6 +104,9 @@ pub struct NfqConfig {
     /// Whether an episode's last transition is terminal (its target is its own cost). The
     /// state holds no time, so with `discount` < 1 the horizon is better left out (false).
     pub horizon_terminal: bool,
+    /// How each state dimension is scaled after its mean is taken off: "per_dimension" (by its
+    /// own std over the training split) or "shared" (one std for all of a source's dimensions).
+    pub input_scaling: String,
     /// Rprop's initial and largest step size (Riedmiller's usual: 0.1 and 50).
     pub rprop_step0: f64,
     pub rprop_step_max: f64,
@@ -138,12 +141,16 @@ impl Default for NfqConfig {
             horizon_terminal: true,
             rprop_step0: 0.01,
             rprop_step_max: 1.0,
+            input_scaling: "per_dimension".into(),
         }
     }
 }
 
 /// The cost formulations NFQ knows (`NfqConfig::cost`).
 pub const COSTS: [&str; 2] = ["reward", "goal"];
+
+/// The input scalings NFQ knows (`NfqConfig::input_scaling`).
+pub const SCALINGS: [&str; 2] = ["per_dimension", "shared"];
 
 /// The state sources the nfq stage knows.
 pub const SOURCES: [&str; 3] = ["trained", "random", "true_state"];
@@ -194,6 +201,12 @@ impl NfqConfig {
             self.goal_angle > 0.0 && self.goal_angle < std::f64::consts::PI,
             "nfq.goal_angle = {}: the goal region must lie inside the state space, expected 0 < angle < pi",
             self.goal_angle
+        );
+        ensure!(
+            SCALINGS.contains(&self.input_scaling.as_str()),
+            "nfq.input_scaling: unknown scaling '{}', expected one of {}",
+            self.input_scaling,
+            SCALINGS.join(", ")
         );
         ensure!(self.goal_cost > 0.0 && self.goal_cost <= 1.0, "nfq.goal_cost = {}: expected (0, 1]", self.goal_cost);
         ensure!(

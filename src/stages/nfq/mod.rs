@@ -44,6 +44,18 @@ pub fn column_stats(rows: &[f32], d: usize) -> (Vec<f32>, Vec<f32>) {
     (mean.iter().map(|&m| m as f32).collect(), var.iter().map(|&v| v.sqrt().max(1e-6) as f32).collect())
 }
 
+/// The divisors of NFQ's inputs: each dimension's own std ("per_dimension"), or one for all
+/// ("shared": the root mean square of the dimensions' stds), which keeps the metric the
+/// encoder's alpha gives positions and velocities and does not blow up its near-constant
+/// features.
+fn scale(std: Vec<f32>, scaling: &str) -> Vec<f32> {
+    if scaling != "shared" {
+        return std;
+    }
+    let rms = (std.iter().map(|s| (*s as f64).powi(2)).sum::<f64>() / std.len().max(1) as f64).sqrt();
+    vec![rms as f32; std.len()]
+}
+
 /// The states of a source over the training split, from the encode stage's tables.
 /// Checks that the table was encoded from this model (by its sha256) with k-dimensional states.
 fn source_stats(
@@ -112,7 +124,8 @@ pub fn nfq(
     let model_hash = format!("{:x}", Sha256::digest(std::fs::read(&model_path)?));
     let mut stats = HashMap::new();
     for s in &cfg.sources {
-        stats.insert(s.clone(), source_stats(encode_dir, s, task, &model_hash, trained.shape.state_dim)?);
+        let (mean, std) = source_stats(encode_dir, s, task, &model_hash, trained.shape.state_dim)?;
+        stats.insert(s.clone(), (mean, scale(std, &cfg.input_scaling)));
     }
     let jobs: Vec<(String, usize)> =
         cfg.sources.iter().flat_map(|s| (0..cfg.trials).map(move |t| (s.clone(), t))).collect();
@@ -266,5 +279,17 @@ impl Stage for Nfq {
         let line = r.summary.iter().map(|s| format!("{} {:.1}", s.source, s.final_mean)).collect::<Vec<_>>().join(", ")
             + " (final greedy return)";
         Ok(Summary { line, report: Some(r.markdown) })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shared_scaling_keeps_the_ratios_of_the_dimensions() {
+        assert_eq!(scale(vec![1.0, 3.0], "per_dimension"), [1.0, 3.0]);
+        let s = scale(vec![1.0, 7.0], "shared");
+        assert_eq!(s, [5.0, 5.0], "the RMS of 1 and 7 is 5");
     }
 }
