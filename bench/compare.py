@@ -16,12 +16,17 @@ import subprocess
 import sys
 
 
-def images_per_s(cmd):
+def rate(cmd, unit):
+    """The number before `unit` (e.g. 'images/s') in what `cmd` prints."""
     out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
-    m = re.search(r"([0-9.]+) images/s", out)
+    m = re.search(r"([0-9.]+) " + re.escape(unit), out)
     if not m:
-        sys.exit(f"no 'images/s' in the output of {' '.join(cmd)}:\n{out}")
+        sys.exit(f"no '{unit}' in the output of {' '.join(cmd)}:\n{out}")
     return float(m.group(1))
+
+
+def images_per_s(cmd):
+    return rate(cmd, "images/s")
 
 
 def main():

@@ -8,18 +8,14 @@ per-round ratios, and its range).
     python3 bench/compare_nfq.py --torch-python /path/to/venv/bin/python --rounds 5 --transitions 3000 15000
 """
 import argparse
-import re
 import statistics
-import subprocess
 import sys
+
+from compare import rate
 
 
 def passes_per_s(cmd):
-    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
-    m = re.search(r"median ([0-9.]+) transition-passes/s", out)
-    if not m:
-        sys.exit(f"no 'transition-passes/s' in the output of {' '.join(cmd)}:\n{out}")
-    return float(m.group(1))
+    return rate(cmd, "transition-passes/s")
 
 
 def main():

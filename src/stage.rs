@@ -80,6 +80,13 @@ pub struct Summary {
     pub report: Option<String>,
 }
 
+impl Summary {
+    /// A summary of one line and no report.
+    pub fn line(line: String) -> Summary {
+        Summary { line, report: None }
+    }
+}
+
 /// Worker threads when none are asked for: one per core.
 pub fn default_workers() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get())
@@ -159,13 +166,6 @@ pub fn commit(stage: &dyn Stage, mut ctx: Ctx, existing: Existing, resume: Resum
             .with_context(|| format!("cannot rename {} to {}", work.display(), out.display()))?;
     }
     Ok(summary)
-}
-
-impl Summary {
-    /// A summary of one line and no report.
-    pub fn line(line: String) -> Summary {
-        Summary { line, report: None }
-    }
 }
 
 /// A pipeline file as read: each stage deserialises the sections it uses from it.
