@@ -13,9 +13,10 @@ MUJOCO_WHEEL=mujoco-3.17.0-cp311-cp311-manylinux_2_27_x86_64.manylinux_2_28_x86_
 MUJOCO_WHEEL_SHA256=d66928d86a2d1b601bbaa4dc11db50214d17d5301bb8afd84721313b67ff0874
 MUJOCO_SO_SHA256=23496b023ee80fb61ab71167e94bc649f9941710fde96b18bb8204fb332523ad
 MJ_DIR="$ROOT/third_party/mujoco-$MUJOCO_VERSION/lib"
-# EGL for headless rendering; DejaVu Sans for the text in PNG figures.
-APT_PACKAGES="libegl1 libegl-mesa0 libgl1-mesa-dri fonts-dejavu-core"
-PY_TEST_PACKAGES="mcap==1.6.0 mcap-protobuf-support==0.6.0 polars==2.2.0 numpy==2.4.6 safetensors==0.8.0 rerun-sdk==0.36.3"
+# EGL for headless rendering; DejaVu Sans for the text in PNG figures; libjpeg-turbo (found
+# through pkg-config) for the JPEG frames of imported logs.
+APT_PACKAGES="libegl1 libegl-mesa0 libgl1-mesa-dri fonts-dejavu-core libturbojpeg0-dev pkg-config"
+PY_TEST_PACKAGES="mcap==1.6.0 mcap-protobuf-support==0.6.0 mcap-ros2-support==0.6.0 foxglove-schemas-protobuf==0.4.0 pillow==13.0.0 polars==2.2.0 numpy==2.4.6 safetensors==0.8.0 rerun-sdk==0.36.3"
 
 say() { echo "[setup] $*" >&2; }
 

@@ -1,7 +1,7 @@
 //! `pve bench`: kept throughput benchmarks, so every figure in a note can be rerun.
 
 use std::fmt::Write;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Result;
@@ -187,4 +187,144 @@ pub fn nfq_bench(transitions: usize, epochs: usize, rounds: usize) -> Result<Str
         rayon::current_num_threads(),
         crate::stats::median(rates)
     ))
+}
+
+/// Import throughput: a ROS 2 bag (cdr `sensor_msgs/msg/CompressedImage` JPEG frames of
+/// `width` x `height` and `std_msgs/msg/Float64` actions at 20 Hz) imported to `size` px
+/// frames: read, align, decode, crop, resize, write the dataset. Median over `rounds`.
+pub fn import_bench(frames: usize, width: u32, height: u32, size: u32, rounds: usize, keep: Option<&Path>) -> Result<String> {
+    use crate::data::import::{self, ImportConfig};
+    anyhow::ensure!(frames >= 20 && rounds >= 1, "need at least 20 frames and 1 round");
+    let dir = scratch_dir(9000);
+    std::fs::create_dir_all(&dir)?;
+    let bag = keep.map_or_else(|| dir.join("bench.mcap"), Path::to_path_buf);
+    let (jpeg_bytes, sample) = write_bench_bag(&bag, frames, width, height)?;
+    let cfg = ImportConfig {
+        name: "bench".into(),
+        files: vec![bag.clone()],
+        period: 0.05,
+        steps: 20,
+        size,
+        crop: None,
+        gap: 0.5,
+        episodes_per_file: 100,
+        jpeg_scaling: true,
+        camera: "camera".into(),
+        skip_corrupt: false,
+        image: import::config::ImageSource { topic: "/camera/image_raw/compressed".into() },
+        action: import::config::ActionSource { topic: "/cmd".into(), fields: vec!["data".into()], bounds: None },
+        targets: vec![],
+        reward: None,
+    };
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "{frames} JPEG frames of {width} x {height} ({:.1} KB each) in a ROS 2 bag -> {size} x {size}, {} threads",
+        jpeg_bytes as f64 / frames as f64 / 1e3,
+        rayon::current_num_threads()
+    );
+    // The decoder alone, one thread: what the import's parallel part costs per frame.
+    let mut frame = vec![0u8; (size * size * 3) as usize];
+    for scaling in [false, true] {
+        let t = Instant::now();
+        let n = 200;
+        for _ in 0..n {
+            import::image::compressed(&sample, None, size as usize, scaling, &mut frame)?;
+        }
+        let _ = writeln!(
+            out,
+            "  JPEG decode + crop + resize, 1 thread, DCT scaling {}: {:>8.0} frames/s",
+            if scaling { "on " } else { "off" },
+            n as f64 / t.elapsed().as_secs_f64()
+        );
+    }
+    let mut rates = Vec::new();
+    for round in 0..=rounds {
+        let target = dir.join(format!("out-{round}"));
+        let r = import::import(&cfg, &target)?;
+        let _ = std::fs::remove_dir_all(&target);
+        if round > 0 {
+            rates.push(r.frames as f64 / r.seconds);
+        }
+    }
+    if keep.is_none() {
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+    let _ = writeln!(out, "  import: {:>8.0} frames/s (median of {rounds})", crate::stats::median(rates));
+    Ok(out)
+}
+
+/// The bench's bag: smooth synthetic frames with a moving disc, JPEG quality 90.
+fn write_bench_bag(path: &Path, frames: usize, width: u32, height: u32) -> Result<(usize, Vec<u8>)> {
+    use std::collections::BTreeMap;
+    const HEADER: &str = "================================================================================\n\
+        MSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id\n\
+        ================================================================================\n\
+        MSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n";
+    let image_def = format!("std_msgs/Header header\nstring format\nuint8[] data\n{HEADER}");
+    let mut w = mcap::WriteOptions::new()
+        .compression(Some(mcap::Compression::Zstd))
+        .create(std::io::BufWriter::new(std::fs::File::create(path)?))?;
+    let image_schema = w.add_schema("sensor_msgs/msg/CompressedImage", "ros2msg", image_def.as_bytes())?;
+    let action_schema = w.add_schema("std_msgs/msg/Float64", "ros2msg", b"float64 data\n")?;
+    let image_ch = w.add_channel(image_schema, "/camera/image_raw/compressed", "cdr", &BTreeMap::new())?;
+    let action_ch = w.add_channel(action_schema, "/cmd", "cdr", &BTreeMap::new())?;
+    // A cycle of distinct frames (encoding is not what is measured).
+    let distinct = 64.min(frames);
+    let jpegs: Vec<Vec<u8>> = (0..distinct)
+        .map(|i| {
+            let (cx, cy) = (width as f32 * (0.3 + 0.4 * i as f32 / distinct as f32), height as f32 * 0.5);
+            let mut px = Vec::with_capacity((width * height * 3) as usize);
+            for y in 0..height {
+                for x in 0..width {
+                    let d = ((x as f32 - cx).powi(2) + (y as f32 - cy).powi(2)).sqrt();
+                    let disc = if d < height as f32 * 0.08 { 200.0 } else { 0.0 };
+                    let tex = ((x / 8 + y / 8) % 2) as f32 * 12.0;
+                    px.push((40.0 + x as f32 * 0.2 + tex + disc).min(255.0) as u8);
+                    px.push((60.0 + y as f32 * 0.2 + tex) as u8);
+                    px.push((90.0 + tex + disc * 0.3) as u8);
+                }
+            }
+            let image = turbojpeg::Image {
+                pixels: &px[..],
+                width: width as usize,
+                pitch: width as usize * 3,
+                height: height as usize,
+                format: turbojpeg::PixelFormat::RGB,
+            };
+            turbojpeg::compress(image, 90, turbojpeg::Subsamp::Sub2x2)
+                .map(|b| b.to_vec())
+                .map_err(|e| anyhow::anyhow!("JPEG encoding: {e}"))
+        })
+        .collect::<Result<_>>()?;
+    let mut total = 0;
+    for i in 0..frames {
+        let t = i as u64 * 50_000_000;
+        let (sec, nsec) = ((t / 1_000_000_000) as i32, (t % 1_000_000_000) as u32);
+        let mut m = vec![0u8, 1, 0, 0];
+        m.extend(sec.to_le_bytes());
+        m.extend(nsec.to_le_bytes());
+        for s in ["camera", "jpeg"] {
+            while (m.len() - 4) % 4 != 0 {
+                m.push(0);
+            }
+            m.extend((s.len() as u32 + 1).to_le_bytes());
+            m.extend(s.as_bytes());
+            m.push(0);
+        }
+        while (m.len() - 4) % 4 != 0 {
+            m.push(0);
+        }
+        let jpeg = &jpegs[i % distinct];
+        total += jpeg.len();
+        m.extend((jpeg.len() as u32).to_le_bytes());
+        m.extend(jpeg);
+        let header = |channel_id| mcap::records::MessageHeader { channel_id, sequence: i as u32, log_time: t, publish_time: t };
+        w.write_to_known_channel(&header(image_ch), &m)?;
+        let mut a = vec![0u8, 1, 0, 0];
+        a.extend(((i as f64 * 0.1).sin()).to_le_bytes());
+        w.write_to_known_channel(&header(action_ch), &a)?;
+    }
+    w.finish()?;
+    Ok((total, jpegs[0].clone()))
 }

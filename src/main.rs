@@ -3,6 +3,7 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
 use pve::data::dataset::CollectArgs;
 use pve::data::inspect;
@@ -27,6 +28,18 @@ struct Cli {
 enum Command {
     /// Collect random-start, random-policy episodes of a task as rendered MCAP files.
     Collect(CollectCmd),
+    /// Import recorded MCAP logs (rosbag2 bags, Foxglove recordings) as a dataset directory.
+    Import {
+        /// The import config: files, topics, field paths, control period (README: "Bring your own MCAP").
+        #[arg(long)]
+        config: PathBuf,
+        /// The dataset directory to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// Skip corrupt chunks and the unreadable tail of a truncated file, counting them.
+        #[arg(long)]
+        skip_corrupt: bool,
+    },
     /// Train a position-velocity encoder on a collected dataset (no labels used).
     Train {
         /// A dataset directory written by `pve collect`.
@@ -249,6 +262,26 @@ enum BenchCmd {
         #[arg(long)]
         workers: Option<usize>,
     },
+    /// Import throughput in frames/s: 640 x 480 JPEG frames in a ROS 2 bag to 64 x 64.
+    Import {
+        /// Frames in the generated bag.
+        #[arg(long, default_value_t = 2000)]
+        frames: usize,
+        /// Input width and height.
+        #[arg(long, default_value_t = 640)]
+        width: u32,
+        #[arg(long, default_value_t = 480)]
+        height: u32,
+        /// Training frame size.
+        #[arg(long, default_value_t = 64)]
+        size: u32,
+        /// Timed imports (after one warm-up); the median is reported.
+        #[arg(long, default_value_t = 3)]
+        rounds: usize,
+        /// Keep the generated bag here (for the peer baseline, bench/py_import.py).
+        #[arg(long)]
+        keep: Option<PathBuf>,
+    },
     /// NFQ's Q-network fit (full-batch Rprop, 2 x 250 sigmoid units) in transition-passes/s.
     Nfq {
         /// Transitions in the batch.
@@ -323,17 +356,23 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let stage = Collect::new(c.data.resolve(), c.shard);
             one_stage(&stage, c.out, &[], c.workers, Resume::Never, None)
         }
+        Command::Import { config, out, skip_corrupt } => {
+            let mut cfg = pve::data::import::ImportConfig::load(&config)?;
+            cfg.skip_corrupt |= skip_corrupt;
+            cfg.validate().with_context(|| format!("invalid import config {}", config.display()))?;
+            one_stage(&pve::stages::import::Import::new(cfg), out, &[], None, Resume::Never, None)
+        }
         Command::Train { data, out, config, seed, resume } => {
             let mut cfg: TrainConfig = read_toml(config.as_deref())?;
             if let Some(s) = seed {
                 cfg.seed = s;
             }
             let resume = if resume { Resume::Required } else { Resume::Auto };
-            one_stage(&Train { cfg }, out, &[("collect_train", data)], None, resume, None)
+            one_stage(&Train::new(cfg), out, &[("collect_train", data)], None, resume, None)
         }
         Command::Encode { model, train, test, out } => {
             let inputs = [("train", model), ("collect_train", train), ("collect_test", test)];
-            one_stage(&Encode, out, &inputs, None, Resume::Never, None)
+            one_stage(&Encode::default(), out, &inputs, None, Resume::Never, None)
         }
         Command::Probe { encoded, out, config } => {
             let stage = Probe { cfg: read_toml(config.as_deref())? };
@@ -346,7 +385,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Viz { model, encoded, test, nfq, out, episode, name } => {
             let mut inputs = vec![("train", model), ("encode", encoded), ("collect_test", test)];
             inputs.extend(nfq.map(|n| ("nfq", n)));
-            let stage = Viz { cfg: VizConfig { episode } };
+            let stage = Viz::new(VizConfig { episode });
             one_stage(&stage, out, &inputs, None, Resume::Never, name)
         }
         Command::Inspect { path, sheet, sheet_rows } => {
@@ -386,6 +425,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     println!("  {s:<14} {}", f.label());
                 }
             }
+            Ok(())
+        }
+        Command::Bench(BenchCmd::Import { frames, width, height, size, rounds, keep }) => {
+            print!("{}", pve::bench::import_bench(frames, width, height, size, rounds, keep.as_deref())?);
             Ok(())
         }
         Command::Bench(BenchCmd::Train { size, steps, batch, alpha }) => {

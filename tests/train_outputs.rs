@@ -156,7 +156,7 @@ fn training_is_deterministic_and_resume_continues_exactly() {
 fn record(t: &Trainer) -> train::TrainRecord {
     train::TrainRecord {
         format: "pve-train/1".into(),
-        task: t.task,
+        task: t.task.name.clone(),
         image_size: t.enc.shape.image_size,
         data_collect: serde_json::Value::Null,
         inputs: Default::default(),

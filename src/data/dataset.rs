@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 use crate::data::episode::Episode;
 use crate::data::mcap_file::{self, FileInfo};
 use crate::data::sim;
-use crate::data::task::Task;
+use crate::data::task::{Task, TaskInfo};
 
 /// Everything that determines a dataset's content. Worker count and shard do not.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -75,14 +75,79 @@ pub fn episode_file_name(index: u32) -> String {
     format!("episodes-{index:05}.mcap")
 }
 
-/// `dataset.json`: what every shard of one collect agrees on.
+/// `dataset.json`: what every shard of one collect agrees on. A dataset is either collected
+/// (`collect`) or imported from recorded logs (`import`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DatasetInfo {
     pub format: String,
-    pub collect: CollectArgs,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub collect: Option<CollectArgs>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub import: Option<ImportInfo>,
     pub pve_version: String,
     pub mujoco_version: String,
+}
+
+/// What `pve import` made: the dataset's shape and task, and the import config it came from.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ImportInfo {
+    pub task: String,
+    pub camera: String,
+    pub episodes: u32,
+    pub steps: u32,
+    pub size: u32,
+    pub action_dim: usize,
+    pub action_bounds: (f64, f64),
+    pub targets: Vec<String>,
+    /// The control period, seconds.
+    pub period: f64,
+    /// The import config as resolved, with the source files' sizes and hashes.
+    pub config: serde_json::Value,
+}
+
+impl DatasetInfo {
+    pub fn collected(collect: CollectArgs, mujoco_version: String) -> DatasetInfo {
+        DatasetInfo {
+            format: mcap_file::FORMAT.into(),
+            collect: Some(collect),
+            import: None,
+            pve_version: crate::PVE_VERSION.into(),
+            mujoco_version,
+        }
+    }
+
+    pub fn task(&self) -> TaskInfo {
+        match (&self.collect, &self.import) {
+            (Some(c), _) => c.task.into(),
+            (None, Some(i)) => TaskInfo {
+                name: i.task.clone(),
+                builtin: None,
+                action_dim: i.action_dim,
+                targets: i.targets.clone(),
+            },
+            (None, None) => unreachable!("checked by read_dataset_info"),
+        }
+    }
+
+    /// (camera, episodes, steps per episode, image size).
+    pub fn shape(&self) -> (&str, u32, u32, u32) {
+        match (&self.collect, &self.import) {
+            (Some(c), _) => (&c.camera, c.episodes, c.steps, c.size),
+            (None, Some(i)) => (&i.camera, i.episodes, i.steps, i.size),
+            (None, None) => unreachable!("checked by read_dataset_info"),
+        }
+    }
+
+    /// How the episodes were made, as JSON: collect's arguments or the import's record.
+    pub fn origin(&self) -> serde_json::Value {
+        match (&self.collect, &self.import) {
+            (Some(c), _) => serde_json::to_value(c).expect("collect args serialise"),
+            (None, Some(i)) => serde_json::json!({ "import": i }),
+            (None, None) => serde_json::Value::Null,
+        }
+    }
 }
 
 /// One manifest row.
@@ -169,7 +234,14 @@ pub fn read_manifest(path: &Path) -> Result<Vec<ManifestRow>> {
 pub fn read_dataset_info(dir: &Path) -> Result<DatasetInfo> {
     let path = dir.join(DATASET_JSON);
     let text = std::fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
-    serde_json::from_str(&text).with_context(|| format!("{}: not a valid pve dataset.json", path.display()))
+    let info: DatasetInfo =
+        serde_json::from_str(&text).with_context(|| format!("{}: not a valid pve dataset.json", path.display()))?;
+    ensure!(
+        info.collect.is_some() != info.import.is_some(),
+        "{}: expected exactly one of 'collect' and 'import'",
+        path.display()
+    );
+    Ok(info)
 }
 
 /// A complete dataset on disk.
@@ -194,11 +266,11 @@ impl Dataset {
         let info = read_dataset_info(dir)?;
         let manifest = read_manifest(&manifest_path)?;
         ensure!(
-            manifest.len() == info.collect.episodes as usize,
+            manifest.len() == info.shape().1 as usize,
             "{}: manifest lists {} episodes, dataset.json says {}",
             dir.display(),
             manifest.len(),
-            info.collect.episodes
+            info.shape().1
         );
         Ok(Dataset { dir: dir.to_path_buf(), info, manifest })
     }
@@ -221,12 +293,12 @@ impl Dataset {
 
     pub fn read_file(&self, path: &Path) -> Result<(FileInfo, Vec<Episode>)> {
         let (info, eps) = mcap_file::read(path)?;
-        let c = &self.info.collect;
+        let (camera, _, steps, size) = self.info.shape();
         ensure!(
-            info.task == c.task
-                && info.camera == c.camera
-                && info.size == c.size as usize
-                && info.steps == c.steps as usize,
+            info.task == self.info.task()
+                && info.camera == camera
+                && info.size == size as usize
+                && info.steps == steps as usize,
             "{}: task/camera/size/steps differ from {}",
             path.display(),
             DATASET_JSON

@@ -1,4 +1,5 @@
-//! `pve inspect`: a human summary of a dataset directory or one episode file.
+//! `pve inspect`: a human summary of a dataset directory, one episode file, or the channels of
+//! any MCAP file (a rosbag2 bag, a Foxglove recording) before importing it.
 
 use std::fmt::Write;
 use std::path::Path;
@@ -18,6 +19,9 @@ pub fn inspect(path: &Path) -> Result<String> {
         let first = ds.files()[0].clone();
         (mcap_file::read_info(&first)?, eps, files)
     } else {
+        if let Err(e) = mcap_file::read_info(path) {
+            return channels(path, &format!("{e:#}"));
+        }
         let (info, eps) = mcap_file::read(path)?;
         (info, eps, 1)
     };
@@ -42,8 +46,8 @@ fn header(out: &mut String, path: &Path, info: &FileInfo, eps: &[Episode], files
     let _ = writeln!(
         out,
         "  control step {} s ({} x {} s)  pve {}  MuJoCo {}",
-        info.physics_timestep * info.task.substeps() as f64,
-        info.task.substeps(),
+        info.control_dt(),
+        info.substeps,
         info.physics_timestep,
         info.pve_version,
         info.mujoco_version
@@ -62,10 +66,10 @@ fn ranges(out: &mut String, info: &FileInfo, eps: &[Episode]) {
         let _ = writeln!(out, "  {name:<14} {:>10.4} {:>10.4} {:>10.4} {:>10.4}", m.min, m.mean(), m.max, m.std());
     };
     row("reward", &mut eps.iter().flat_map(|e| e.rewards.iter().copied()));
-    for d in 0..info.task.action_dim() {
+    for d in 0..info.task.action_dim {
         row(&format!("action[{d}]"), &mut eps.iter().flat_map(|e| (0..e.steps).map(move |t| e.action(t)[d])));
     }
-    for (i, name) in info.task.target_names().iter().enumerate() {
+    for (i, name) in info.task.targets.iter().enumerate() {
         row(name, &mut eps.iter().flat_map(|e| (0..e.steps).map(move |t| e.target(t)[i])));
     }
     row("pixel", &mut eps.iter().flat_map(|e| e.images.iter().map(|&p| p as f64)));
@@ -95,4 +99,48 @@ pub fn contact_sheet(path: &Path, png_path: &Path, rows: usize) -> Result<()> {
         }
     }
     crate::io::png::write_png(png_path, w, h, &img)
+}
+
+/// Any MCAP file: per channel, its topic, schema, encodings, message count, time span and rate.
+pub fn channels(path: &Path, why_not_pve: &str) -> Result<String> {
+    use std::collections::BTreeMap;
+    let buf = std::fs::read(path).map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))?;
+    anyhow::ensure!(buf.starts_with(mcap::MAGIC), "{}: not an MCAP file (bad magic bytes)", path.display());
+    // (schema, schema encoding, message encoding, count, first, last) by topic.
+    let mut topics: BTreeMap<String, (String, String, String, u64, u64, u64)> = BTreeMap::new();
+    let mut error = None;
+    for m in mcap::MessageStream::new(&buf)? {
+        let m = match m {
+            Ok(m) => m,
+            Err(e) => {
+                error = Some(e.to_string());
+                break;
+            }
+        };
+        let c = &m.channel;
+        let t = topics.entry(c.topic.clone()).or_insert_with(|| {
+            let (name, enc) = c.schema.as_ref().map_or(("(none)".into(), "".into()), |s| (s.name.clone(), s.encoding.clone()));
+            (name, enc, c.message_encoding.clone(), 0, m.log_time, m.log_time)
+        });
+        t.3 += 1;
+        t.4 = t.4.min(m.log_time);
+        t.5 = t.5.max(m.log_time);
+    }
+    let mut out = String::new();
+    let _ = writeln!(out, "{}", path.display());
+    let _ = writeln!(out, "  not a pve episode file ({why_not_pve}); its channels:");
+    let _ = writeln!(
+        out,
+        "  {:<32} {:<34} {:<10} {:<9} {:>9} {:>9} {:>8}",
+        "topic", "schema", "schema enc", "msg enc", "messages", "span (s)", "rate Hz"
+    );
+    for (topic, (schema, senc, menc, n, first, last)) in &topics {
+        let span = (last - first) as f64 * 1e-9;
+        let rate = if *n > 1 && span > 0.0 { (*n - 1) as f64 / span } else { 0.0 };
+        let _ = writeln!(out, "  {topic:<32} {schema:<34} {senc:<10} {menc:<9} {n:>9} {span:>9.2} {rate:>8.1}");
+    }
+    if let Some(e) = error {
+        let _ = writeln!(out, "  stopped reading: {e} (pve import --skip-corrupt imports what precedes)");
+    }
+    Ok(out)
 }

@@ -16,13 +16,15 @@ use prost::Message;
 
 use crate::data::episode::Episode;
 use crate::data::proto::{descriptor_set, foxglove, pve};
-use crate::data::task::Task;
+use crate::data::task::{Task, TaskInfo};
 
 pub const FORMAT: &str = "pve-episodes/1";
 pub const STATE_TOPIC: &str = "/state";
 pub const ACTION_TOPIC: &str = "/action";
 pub const REWARD_TOPIC: &str = "/reward";
 pub const METADATA_NAME: &str = "pve";
+/// The `source` metadata value of files `pve import` writes (absent in collected files).
+pub const SOURCE_IMPORT: &str = "import";
 
 pub fn camera_topic(camera: &str) -> String {
     format!("/camera/{camera}")
@@ -31,11 +33,12 @@ pub fn camera_topic(camera: &str) -> String {
 /// What the `pve` metadata record of every file says (all values stored as strings).
 #[derive(Clone, Debug, PartialEq)]
 pub struct FileInfo {
-    pub task: Task,
+    /// A built-in task (collected) or a recorded one (imported: `task.builtin` is None).
+    pub task: TaskInfo,
     pub camera: String,
     pub size: usize,
     pub steps: usize,
-    /// The collect arguments this file is part of (episodes, seed, ...), as JSON.
+    /// The collect arguments (or the import config) this file is part of, as JSON.
     pub collect: String,
     pub seed: u64,
     pub file_index: u32,
@@ -43,7 +46,10 @@ pub struct FileInfo {
     pub episodes_in_file: u32,
     pub nq: usize,
     pub nv: usize,
+    pub action_bounds: (f64, f64),
+    /// The simulator's timestep (imported: the control period, with one substep).
     pub physics_timestep: f64,
+    pub substeps: usize,
     pub pve_version: String,
     pub mujoco_version: String,
 }
@@ -51,15 +57,20 @@ pub struct FileInfo {
 impl FileInfo {
     /// Control step in nanoseconds: the spacing of log_time between steps.
     pub fn control_dt_ns(&self) -> u64 {
-        (self.physics_timestep * 1e9).round() as u64 * self.task.substeps() as u64
+        (self.physics_timestep * 1e9).round() as u64 * self.substeps as u64
+    }
+
+    /// Seconds between steps.
+    pub fn control_dt(&self) -> f64 {
+        self.physics_timestep * self.substeps as f64
     }
 
     fn to_map(&self) -> BTreeMap<String, String> {
-        let t = self.task;
-        let (lo, hi) = t.action_bounds();
-        let kv = [
+        let t = &self.task;
+        let (lo, hi) = self.action_bounds;
+        let mut kv = vec![
             ("format", FORMAT.to_string()),
-            ("task", t.name().to_string()),
+            ("task", t.name.clone()),
             ("camera", self.camera.clone()),
             ("size", self.size.to_string()),
             ("steps", self.steps.to_string()),
@@ -70,15 +81,18 @@ impl FileInfo {
             ("episodes_in_file", self.episodes_in_file.to_string()),
             ("nq", self.nq.to_string()),
             ("nv", self.nv.to_string()),
-            ("action_dim", t.action_dim().to_string()),
+            ("action_dim", t.action_dim.to_string()),
             ("action_bounds", format!("{lo},{hi}")),
-            ("targets", t.target_names().join(",")),
+            ("targets", t.targets.join(",")),
             ("physics_timestep", self.physics_timestep.to_string()),
-            ("substeps", t.substeps().to_string()),
-            ("control_dt", (self.physics_timestep * t.substeps() as f64).to_string()),
+            ("substeps", self.substeps.to_string()),
+            ("control_dt", self.control_dt().to_string()),
             ("pve_version", self.pve_version.clone()),
             ("mujoco_version", self.mujoco_version.clone()),
         ];
+        if t.builtin.is_none() {
+            kv.push(("source", SOURCE_IMPORT.to_string()));
+        }
         kv.into_iter().map(|(k, v)| (k.to_string(), v)).collect()
     }
 
@@ -90,8 +104,24 @@ impl FileInfo {
         let format = get("format")?;
         ensure!(format == FORMAT, "metadata 'pve': format '{format}', expected '{FORMAT}'");
         let num = |k: &str| -> Result<u64> { parse(k, get(k)?) };
+        let name = get("task")?;
+        let task = match m.get("source").map(String::as_str) {
+            None => TaskInfo::from(name.parse::<Task>()?),
+            Some(SOURCE_IMPORT) => TaskInfo {
+                name: name.clone(),
+                builtin: None,
+                action_dim: num("action_dim")? as usize,
+                targets: get("targets")?.split(',').filter(|s| !s.is_empty()).map(str::to_string).collect(),
+            },
+            Some(other) => bail!("metadata 'pve' key 'source': '{other}', expected '{SOURCE_IMPORT}' or none"),
+        };
+        let bounds = get("action_bounds")?;
+        let action_bounds = bounds
+            .split_once(',')
+            .and_then(|(lo, hi)| Some((lo.parse().ok()?, hi.parse().ok()?)))
+            .with_context(|| format!("metadata 'pve' key 'action_bounds': cannot parse '{bounds}'"))?;
         let info = FileInfo {
-            task: get("task")?.parse()?,
+            task,
             camera: get("camera")?.clone(),
             size: num("size")? as usize,
             steps: num("steps")? as usize,
@@ -102,11 +132,15 @@ impl FileInfo {
             episodes_in_file: num("episodes_in_file")? as u32,
             nq: num("nq")? as usize,
             nv: num("nv")? as usize,
+            action_bounds,
             physics_timestep: parse("physics_timestep", get("physics_timestep")?)?,
+            substeps: num("substeps")? as usize,
             pve_version: get("pve_version")?.clone(),
             mujoco_version: get("mujoco_version")?.clone(),
         };
-        info.task.camera(&info.camera)?;
+        if let Some(t) = info.task.builtin {
+            t.camera(&info.camera)?;
+        }
         Ok(info)
     }
 }
@@ -120,7 +154,7 @@ fn write_to(path: &Path, info: &FileInfo, episodes: &[Episode]) -> Result<()> {
     let file = File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
     let mut w =
         WriteOptions::new().compression(Some(Compression::Zstd)).create(BufWriter::with_capacity(1 << 20, file))?;
-    let task = info.task;
+    let task = &info.task;
 
     let image_schema = w.add_schema("foxglove.RawImage", "protobuf", &descriptor_set("foxglove/RawImage.proto"))?;
     let episode_fds = descriptor_set("pve/episode.proto");
@@ -130,15 +164,15 @@ fn write_to(path: &Path, info: &FileInfo, episodes: &[Episode]) -> Result<()> {
     let meta = |kv: &[(&str, String)]| -> BTreeMap<String, String> {
         kv.iter().map(|(k, v)| (k.to_string(), v.clone())).collect()
     };
-    let (lo, hi) = task.action_bounds();
+    let (lo, hi) = info.action_bounds;
     let image_ch = w.add_channel(image_schema, &camera_topic(&info.camera), "protobuf", &BTreeMap::new())?;
     let state_ch =
-        w.add_channel(state_schema, STATE_TOPIC, "protobuf", &meta(&[("targets", task.target_names().join(","))]))?;
+        w.add_channel(state_schema, STATE_TOPIC, "protobuf", &meta(&[("targets", task.targets.join(","))]))?;
     let action_ch = w.add_channel(
         action_schema,
         ACTION_TOPIC,
         "protobuf",
-        &meta(&[("bounds", format!("{lo},{hi}")), ("dim", task.action_dim().to_string())]),
+        &meta(&[("bounds", format!("{lo},{hi}")), ("dim", task.action_dim.to_string())]),
     )?;
     let reward_ch = w.add_channel(reward_schema, REWARD_TOPIC, "protobuf", &BTreeMap::new())?;
 
@@ -252,8 +286,7 @@ fn info_of(buf: &[u8]) -> Result<FileInfo> {
 fn read_bytes(buf: &[u8]) -> Result<(FileInfo, Vec<Episode>)> {
     let info = info_of(buf)?;
     let (n, first, steps, size) = (info.episodes_in_file as usize, info.first_episode, info.steps, info.size);
-    let task = info.task;
-    let (adim, ntar) = (task.action_dim(), task.target_names().len());
+    let (adim, ntar) = (info.task.action_dim, info.task.targets.len());
     let frame = size * size * 3;
     let mut eps: Vec<Episode> = (0..n)
         .map(|i| Episode {

@@ -254,3 +254,32 @@ impl FromStr for Task {
 pub struct TaskOnly {
     pub task: Task,
 }
+
+/// What the stages after a dataset need to know of its task: a built-in task (`pve collect`)
+/// or a recorded one (`pve import`), which has no simulator, so no paper weights and no NFQ.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TaskInfo {
+    /// The task's name: a built-in task's, or the one an import config gives.
+    pub name: String,
+    pub builtin: Option<Task>,
+    pub action_dim: usize,
+    /// The probe's targets (true-state values recorded with every step).
+    pub targets: Vec<String>,
+}
+
+impl From<Task> for TaskInfo {
+    fn from(t: Task) -> TaskInfo {
+        TaskInfo {
+            name: t.name().to_string(),
+            builtin: Some(t),
+            action_dim: t.action_dim(),
+            targets: t.target_names().iter().map(|s| s.to_string()).collect(),
+        }
+    }
+}
+
+impl fmt::Display for TaskInfo {
+    fn fmt(&self, f: &mut fmt::Formatter) -> fmt::Result {
+        f.write_str(&self.name)
+    }
+}

@@ -81,12 +81,7 @@ pub fn collect(args: &CollectArgs, out: &Path, opts: &CollectOptions) -> Result<
     args.validate()?;
     ensure!(opts.workers >= 1, "workers must be at least 1");
     let start = Instant::now();
-    let info = DatasetInfo {
-        format: mcap_file::FORMAT.into(),
-        collect: args.clone(),
-        pve_version: crate::PVE_VERSION.into(),
-        mujoco_version: sim::mujoco_version().into(),
-    };
+    let info = DatasetInfo::collected(args.clone(), sim::mujoco_version().into());
     let shard = opts.shard.unwrap_or(Shard { index: 0, count: 1 });
     prepare_out_dir(out, &info, opts.shard)?;
     // The physics timestep recorded in every file's metadata (one model compile per collect).
@@ -199,7 +194,7 @@ fn write_file(
     let nq = eps.first().map_or(0, |e| e.nq);
     let nv = eps.first().map_or(0, |e| e.nv);
     let file_info = FileInfo {
-        task: args.task,
+        task: args.task.into(),
         camera: args.camera.clone(),
         size: args.size as usize,
         steps: args.steps as usize,
@@ -210,7 +205,9 @@ fn write_file(
         episodes_in_file: range.len() as u32,
         nq,
         nv,
+        action_bounds: args.task.action_bounds(),
         physics_timestep: timestep,
+        substeps: args.task.substeps(),
         pve_version: info.pve_version.clone(),
         mujoco_version: info.mujoco_version.clone(),
     };
@@ -355,6 +352,9 @@ fn default_episodes_per_file() -> u32 {
 
 /// The two splits of the pipeline's `[collect]` section.
 pub fn from_pipeline(file: &PipelineFile) -> Result<Vec<Box<dyn Stage>>> {
+    if crate::stages::DataStages::of(file)? != crate::stages::DataStages::Collect {
+        return Ok(vec![]);
+    }
     let c = file.sections::<Sections>()?.collect;
     let split = |s: &SplitSection, name: &'static str, split: &'static str| -> Result<Box<dyn Stage>> {
         let args = CollectArgs {

@@ -15,7 +15,7 @@ use sha2::{Digest, Sha256};
 
 use crate::data::dataset::Dataset;
 use crate::data::episode::Episode;
-use crate::data::task::Task;
+use crate::data::task::{Task, TaskInfo};
 use crate::model::encoder::{Encoder, EncoderShape};
 use crate::model::priors;
 use crate::stage::{Ctx, PipelineFile, Stage, Summary};
@@ -53,14 +53,15 @@ impl Encoded {
 }
 
 /// Encodes episodes with `enc`; velocities are alpha (s_p(t) - s_p(t-1)).
-pub fn encode_episodes(enc: &Encoder, alpha: f64, task: Task, episodes: &[Episode]) -> Result<Encoded> {
+pub fn encode_episodes(enc: &Encoder, alpha: f64, task: impl Into<TaskInfo>, episodes: &[Episode]) -> Result<Encoded> {
+    let task = task.into();
     let k = enc.shape.state_dim;
     let mut out = Encoded { k, ..Default::default() };
     let mut cols: BTreeMap<usize, (String, Vec<f64>)> = BTreeMap::new();
     let mut names: Vec<String> = Vec::new();
     if let Some(e) = episodes.first() {
         names.extend((0..e.action_dim).map(|i| format!("action_{i}")));
-        names.extend(task.target_names().iter().map(|s| s.to_string()));
+        names.extend(task.targets.iter().cloned());
         names.extend((0..e.nq).map(|i| format!("qpos_{i}")));
         names.extend((0..e.nv).map(|i| format!("qvel_{i}")));
         for (i, n) in names.iter().enumerate() {
@@ -190,6 +191,20 @@ pub fn read_metadata(path: &Path) -> Result<serde_json::Value> {
     serde_json::from_str(&text).with_context(|| format!("{}: 'pve' metadata is not JSON", path.display()))
 }
 
+/// The task an encode table's metadata names: a built-in task, or an imported dataset's
+/// (recorded under `collect.import`, with its targets).
+pub fn task_of(meta: &serde_json::Value) -> Result<TaskInfo> {
+    let name = meta["task"].as_str().context("encode metadata lacks the task")?;
+    let import = &meta["collect"]["import"];
+    if import.is_null() {
+        return Ok(name.parse::<Task>()?.into());
+    }
+    let targets: Vec<String> =
+        serde_json::from_value(import["targets"].clone()).context("encode metadata: import lacks targets")?;
+    let action_dim = import["action_dim"].as_u64().context("encode metadata: import lacks action_dim")? as usize;
+    Ok(TaskInfo { name: name.to_string(), builtin: None, action_dim, targets })
+}
+
 pub struct EncodeReport {
     pub frames: usize,
     pub seconds: f64,
@@ -208,11 +223,11 @@ pub fn encode(model_dir: &Path, train_dir: &Path, test_dir: &Path, out: &Path) -
     let mut frames = 0;
     for (split, dir) in SPLITS.iter().zip([train_dir, test_dir]) {
         let ds = Dataset::open(dir)?;
-        let task = ds.info.collect.task;
+        let task = ds.info.task();
         let episodes = ds.read_all()?;
         for (name, enc) in ENCODERS.iter().zip([&trained, &random]) {
-            let e =
-                encode_episodes(enc, alpha, task, &episodes).with_context(|| format!("encoding {}", dir.display()))?;
+            let e = encode_episodes(enc, alpha, task.clone(), &episodes)
+                .with_context(|| format!("encoding {}", dir.display()))?;
             frames += e.len();
             let metadata =
                 vec![
@@ -222,9 +237,9 @@ pub fn encode(model_dir: &Path, train_dir: &Path, test_dir: &Path, out: &Path) -
                     "model_sha256": model_hash,
                     "alpha": alpha,
                     "state_dim": enc.shape.state_dim,
-                    "task": task,
-                    "camera": ds.info.collect.camera,
-                    "collect": ds.info.collect,
+                    "task": task.name,
+                    "camera": ds.info.shape().0,
+                    "collect": ds.info.origin(),
                     "train_record": meta.get("record").and_then(|r| serde_json::from_str::<serde_json::Value>(r).ok()),
                     "versions": crate::versions(),
                 }).to_string()),
@@ -242,10 +257,23 @@ pub fn encode(model_dir: &Path, train_dir: &Path, test_dir: &Path, out: &Path) -
 pub const SECTIONS: &[&str] = &["encode"];
 
 /// `encode`: the model (`train`) and both splits in, the four state tables out.
-pub struct Encode;
+pub struct Encode {
+    /// The model's stage and the two splits' (collected or imported).
+    pub inputs: &'static [&'static str],
+}
 
-pub fn from_pipeline(_file: &PipelineFile) -> Result<Vec<Box<dyn Stage>>> {
-    Ok(vec![Box::new(Encode)])
+impl Default for Encode {
+    fn default() -> Encode {
+        Encode { inputs: &["train", "collect_train", "collect_test"] }
+    }
+}
+
+pub fn from_pipeline(file: &PipelineFile) -> Result<Vec<Box<dyn Stage>>> {
+    let inputs: &'static [&'static str] = match crate::stages::DataStages::of(file)? {
+        crate::stages::DataStages::Collect => &["train", "collect_train", "collect_test"],
+        crate::stages::DataStages::Import => &["train", "import_train", "import_test"],
+    };
+    Ok(vec![Box::new(Encode { inputs })])
 }
 
 impl Stage for Encode {
@@ -253,7 +281,7 @@ impl Stage for Encode {
         "encode"
     }
     fn inputs(&self) -> &'static [&'static str] {
-        &["train", "collect_train", "collect_test"]
+        self.inputs
     }
     fn config(&self) -> serde_json::Value {
         serde_json::json!({})
@@ -262,7 +290,7 @@ impl Stage for Encode {
         crate::pipeline::code_hash::of(module_path!())
     }
     fn run(&self, ctx: &Ctx) -> Result<Summary> {
-        let (model, train, test) = (ctx.input("train")?, ctx.input("collect_train")?, ctx.input("collect_test")?);
+        let (model, train, test) = (ctx.input("train")?, ctx.input(self.inputs[1])?, ctx.input(self.inputs[2])?);
         let r = encode(model, train, test, &ctx.out)?;
         Ok(Summary::line(format!("{} frames, {:.0} frames/s", r.frames, r.frames as f64 / r.seconds.max(1e-9))))
     }

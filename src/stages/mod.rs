@@ -1,12 +1,13 @@
 //! The pipeline's stages, one module each, every one a [`Stage`]. A new stage is a new module
 //! here plus one line in [`REGISTRY`]; its code hash is derived from its module (build.rs).
 
-use anyhow::Result;
+use anyhow::{Result, bail};
 
 use crate::stage::{PipelineFile, Stage};
 
 pub mod collect;
 pub mod encode;
+pub mod import;
 pub mod nfq;
 pub mod probe;
 pub mod train;
@@ -18,9 +19,29 @@ pub type Build = fn(&PipelineFile) -> Result<Vec<Box<dyn Stage>>>;
 /// Every kind of stage, in dependency order, with the pipeline-file sections it reads.
 pub const REGISTRY: &[(&[&str], Build)] = &[
     (collect::SECTIONS, collect::from_pipeline),
+    (import::SECTIONS, import::from_pipeline),
     (train::SECTIONS, train::from_pipeline),
     (encode::SECTIONS, encode::from_pipeline),
     (probe::SECTIONS, probe::from_pipeline),
     (nfq::SECTIONS, nfq::from_pipeline),
     (viz::SECTIONS, viz::from_pipeline),
 ];
+
+/// Where a pipeline's episodes come from: `[collect]` (simulated: stages `collect_train`,
+/// `collect_test`) or `[import]` (recorded logs: `import_train`, `import_test`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DataStages {
+    Collect,
+    Import,
+}
+
+impl DataStages {
+    pub fn of(file: &PipelineFile) -> Result<DataStages> {
+        match (file.has("collect"), file.has("import")) {
+            (true, false) => Ok(DataStages::Collect),
+            (false, true) => Ok(DataStages::Import),
+            (true, true) => bail!("a pipeline has [collect] (simulated episodes) or [import] (recorded logs), not both"),
+            (false, false) => bail!("a pipeline needs [collect] (simulated episodes) or [import] (recorded logs)"),
+        }
+    }
+}

@@ -19,7 +19,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::data::task::Task;
+use crate::data::task::{Task, TaskInfo};
 use crate::model::adam::MlpAdam;
 use crate::model::mlp::{Activation, Mlp};
 use crate::stage::{Ctx, PipelineFile, Stage, Summary};
@@ -269,9 +269,9 @@ pub fn probe(encode_dir: &Path, out: &Path, cfg: &ProbeConfig) -> Result<ProbeRe
             );
         }
     }
-    let task: Task = serde_json::from_value(meta["task"].clone()).context("encode metadata lacks the task")?;
+    let task = encode::task_of(&meta)?;
     let camera = meta["camera"].as_str().unwrap_or_default().to_string();
-    let targets: Vec<String> = task.target_names().iter().map(|s| s.to_string()).collect();
+    let targets = task.targets.clone();
     let dy = targets.len();
     // Per representation: (name, states train, targets train, states test, targets test, dim).
     let mut inputs = Vec::new();
@@ -319,12 +319,12 @@ pub fn probe(encode_dir: &Path, out: &Path, cfg: &ProbeConfig) -> Result<ProbeRe
     ])?;
     let provenance = serde_json::json!({ "probe": cfg, "encode": meta, "versions": crate::versions() }).to_string();
     crate::io::parquet::write_parquet(&out.join("metrics.parquet"), &batch, &[("pve".into(), provenance)])?;
-    let markdown = report(task, &camera, &targets, &results, cfg);
+    let markdown = report(&task, &camera, &targets, &results, cfg);
     crate::io::atomic::write_bytes(&out.join("report.md"), &markdown)?;
     Ok(ProbeReport { results, targets, markdown })
 }
 
-fn report(task: Task, camera: &str, targets: &[String], results: &[ProbeResult], cfg: &ProbeConfig) -> String {
+fn report(task: &TaskInfo, camera: &str, targets: &[String], results: &[ProbeResult], cfg: &ProbeConfig) -> String {
     let by: BTreeMap<&str, &ProbeResult> = results.iter().map(|r| (r.encoder.as_str(), r)).collect();
     let mut s = String::new();
     let _ = writeln!(s, "# Probe: {task} ({camera})\n");
@@ -337,7 +337,7 @@ fn report(task: Task, camera: &str, targets: &[String], results: &[ProbeResult],
         writeln!(s, "| target | trained MSE | random MSE | true-state MSE | paper MSE | trained GTC | random GTC |");
     let _ = writeln!(s, "| --- | --- | --- | --- | --- | --- | --- |");
     for (j, t) in targets.iter().enumerate() {
-        let paper = paper_mse(task, camera, t).map_or("—".to_string(), |v| format!("{v:.4}"));
+        let paper = task.builtin.and_then(|b| paper_mse(b, camera, t)).map_or("—".to_string(), |v| format!("{v:.4}"));
         let _ = writeln!(
             s,
             "| {t} | {:.4} | {:.4} | {:.4} | {paper} | {:.3} | {:.3} |",

@@ -179,7 +179,7 @@ pub fn viz(inp: &VizInputs, out: &Path) -> Result<VizReport> {
         .with_context(|| format!("{}: metadata lacks 'model_sha256'", test_table.display()))?
         .to_string();
     let ds = Dataset::open(inp.test_data)?;
-    let info = &ds.info.collect;
+    let (task, camera) = (ds.info.task(), ds.info.shape().0.to_string());
     let episodes = ds.read_all()?;
     let ep = episodes
         .get(inp.episode)
@@ -207,8 +207,8 @@ pub fn viz(inp: &VizInputs, out: &Path) -> Result<VizReport> {
             "pve",
             &rerun::AnyValues::default()
                 .with_component::<rerun::components::Text>("experiment", text(inp.experiment))
-                .with_component::<rerun::components::Text>("task", text(info.task.name()))
-                .with_component::<rerun::components::Text>("camera", text(&info.camera))
+                .with_component::<rerun::components::Text>("task", text(&task.name))
+                .with_component::<rerun::components::Text>("camera", text(&camera))
                 .with_component::<rerun::components::Text>("model_sha256", text(&model_hash))
                 .with_component::<rerun::components::Text>("pve_version", text(crate::PVE_VERSION)),
         )?;
@@ -256,7 +256,7 @@ pub fn viz(inp: &VizInputs, out: &Path) -> Result<VizReport> {
     });
     crate::io::atomic::write_bytes(&out.join(PCA_JSON), serde_json::to_string_pretty(&json)? + "\n")?;
 
-    let title = format!("{} ({} camera)", info.task, info.camera);
+    let title = format!("{task} ({camera} camera)");
     let ev = |i: usize| explained.get(i).copied().unwrap_or(0.0) * 100.0;
     let axes = (format!("PC1 ({:.0}% of variance)", ev(0)), format!("PC2 ({:.0}%)", ev(1)));
     let points: Vec<(f64, f64, plot::RGBColor)> =
@@ -426,6 +426,14 @@ pub struct VizConfig {
 /// recording and figures out. The recording is named after the experiment.
 pub struct Viz {
     pub cfg: VizConfig,
+    /// The model, the test split (collected or imported), the state tables, NFQ (if any).
+    pub inputs: &'static [&'static str],
+}
+
+impl Viz {
+    pub fn new(cfg: VizConfig) -> Viz {
+        Viz { cfg, inputs: &["train", "collect_test", "encode", "nfq"] }
+    }
 }
 
 #[derive(Deserialize)]
@@ -435,7 +443,13 @@ struct Sections {
 }
 
 pub fn from_pipeline(file: &PipelineFile) -> Result<Vec<Box<dyn Stage>>> {
-    Ok(vec![Box::new(Viz { cfg: file.sections::<Sections>()?.viz })])
+    let cfg = file.sections::<Sections>()?.viz;
+    let inputs: &'static [&'static str] = match crate::stages::DataStages::of(file)? {
+        crate::stages::DataStages::Collect => &["train", "collect_test", "encode", "nfq"],
+        // NFQ needs a simulator: an imported dataset has none.
+        crate::stages::DataStages::Import => &["train", "import_test", "encode"],
+    };
+    Ok(vec![Box::new(Viz { cfg, inputs })])
 }
 
 impl Stage for Viz {
@@ -445,7 +459,7 @@ impl Stage for Viz {
     /// NFQ's curves join the recording, so viz comes last (on the command line `nfq` may be
     /// left out).
     fn inputs(&self) -> &'static [&'static str] {
-        &["train", "collect_test", "encode", "nfq"]
+        self.inputs
     }
     fn config(&self) -> serde_json::Value {
         serde_json::to_value(&self.cfg).expect("viz config serialises")
@@ -458,7 +472,7 @@ impl Stage for Viz {
             experiment: &ctx.experiment,
             train: ctx.input("train")?,
             encoded: ctx.input("encode")?,
-            test_data: ctx.input("collect_test")?,
+            test_data: ctx.input(self.inputs[1])?,
             nfq: ctx.inputs.get("nfq").map(|p| p.as_path()),
             episode: self.cfg.episode,
         };

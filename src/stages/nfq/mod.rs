@@ -247,12 +247,20 @@ pub struct Nfq {
 struct Sections {
     #[serde(default)]
     nfq: NfqConfig,
-    collect: crate::data::task::TaskOnly,
+    collect: Option<crate::data::task::TaskOnly>,
 }
 
+/// No stage for an imported dataset: NFQ controls a simulated task.
 pub fn from_pipeline(file: &PipelineFile) -> Result<Vec<Box<dyn Stage>>> {
     let s = file.sections::<Sections>()?;
-    let cfg = s.nfq.resolve(s.collect.task);
+    let Some(collect) = s.collect else {
+        anyhow::ensure!(
+            !file.has("nfq"),
+            "[nfq] needs a simulated task ([collect]): an imported dataset has no simulator to control"
+        );
+        return Ok(vec![]);
+    };
+    let cfg = s.nfq.resolve(collect.task);
     cfg.validate().context("invalid [nfq] settings")?;
     Ok(vec![Box::new(Nfq { cfg })])
 }

@@ -11,11 +11,11 @@ use rand_distr::{Distribution, StandardNormal};
 use super::config::TrainConfig;
 use crate::data::dataset::Dataset;
 use crate::data::episode::Episode;
-use crate::data::task::Task;
+use crate::data::task::TaskInfo;
 
 /// Episodes in memory, split into training and validation sets.
 pub struct TrainData {
-    pub task: Task,
+    pub task: TaskInfo,
     pub size: usize,
     pub train: Vec<Episode>,
     pub validation: Vec<Episode>,
@@ -25,10 +25,11 @@ impl TrainData {
     pub fn load(dir: &Path, cfg: &TrainConfig) -> Result<TrainData> {
         let ds = Dataset::open(dir)?;
         let episodes = ds.read_all()?;
-        TrainData::new(ds.info.collect.task, episodes, cfg).with_context(|| format!("training data {}", dir.display()))
+        TrainData::new(ds.info.task(), episodes, cfg).with_context(|| format!("training data {}", dir.display()))
     }
 
-    pub fn new(task: Task, mut episodes: Vec<Episode>, cfg: &TrainConfig) -> Result<TrainData> {
+    pub fn new(task: impl Into<TaskInfo>, mut episodes: Vec<Episode>, cfg: &TrainConfig) -> Result<TrainData> {
+        let task = task.into();
         ensure!(!episodes.is_empty(), "no episodes");
         let size = episodes[0].size;
         for e in &episodes {

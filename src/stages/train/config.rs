@@ -6,7 +6,7 @@ use anyhow::{Result, ensure};
 
 use serde::{Deserialize, Serialize};
 
-use crate::data::task::Task;
+use crate::data::task::{Task, TaskInfo};
 use crate::model::priors::Prior;
 
 /// Loss weights, one per prior (the paper's Table 2), or "auto".
@@ -20,11 +20,13 @@ pub enum Weights {
 }
 
 impl Weights {
-    /// Table 2: pendulum and cart-pole share weights; ball in cup adds controllability.
-    pub fn paper(task: Task) -> Weights {
+    /// Table 2: pendulum and cart-pole share weights; ball in cup adds controllability. A
+    /// recorded task (`None`, an imported dataset) gets the pendulum and cart-pole row, the
+    /// one without controllability; config.json records the weights used.
+    pub fn paper(task: Option<Task>) -> Weights {
         let w = match task {
-            Task::Pendulum | Task::Cartpole => [1.0, 1.0, 0.1, 0.1, 0.2, 0.0],
-            Task::BallInCup => [1.0, 1.0, 0.001, 0.02, 0.005, 0.5],
+            Some(Task::Pendulum | Task::Cartpole) | None => [1.0, 1.0, 0.1, 0.1, 0.2, 0.0],
+            Some(Task::BallInCup) => [1.0, 1.0, 0.001, 0.02, 0.005, 0.5],
         };
         Weights::Manual(Prior::ALL.into_iter().zip(w).collect())
     }
@@ -121,14 +123,15 @@ impl TrainConfig {
     }
 
     /// Fills in what depends on the task (the paper's weights).
-    pub fn resolve(mut self, task: Task) -> TrainConfig {
+    pub fn resolve(mut self, task: impl Into<Option<Task>>) -> TrainConfig {
         if self.weights == Weights::Paper {
-            self.weights = Weights::paper(task);
+            self.weights = Weights::paper(task.into());
         }
         self
     }
 
-    pub fn validate(&self, task: Task) -> Result<()> {
+    pub fn validate(&self, task: impl Into<TaskInfo>) -> Result<()> {
+        let task = task.into();
         ensure!(self.state_dim >= 1, "train.state_dim must be at least 1");
         ensure!(self.batch_sequences >= 2, "train.batch_sequences must be at least 2 (variation compares sequences)");
         ensure!(self.sequence_length >= 3, "train.sequence_length must be at least 3 (accelerations need 3 steps)");
@@ -168,19 +171,19 @@ impl TrainConfig {
             }
         }
         ensure!(
-            !self.active(task).contains(&Prior::Controllability) || task.action_dim() <= self.state_dim,
+            !self.active(task.builtin).contains(&Prior::Controllability) || task.action_dim <= self.state_dim,
             "controllability pairs action dimension i with state dimension i: needs state_dim >= {}",
-            task.action_dim()
+            task.action_dim
         );
         Ok(())
     }
 
     /// The priors that take part: weight > 0 in manual mode; in auto mode those the task's
     /// paper weights use.
-    pub fn active(&self, task: Task) -> Vec<Prior> {
+    pub fn active(&self, task: impl Into<Option<Task>>) -> Vec<Prior> {
         let table = match &self.weights {
             Weights::Manual(w) => w.clone(),
-            Weights::Auto | Weights::Paper => match Weights::paper(task) {
+            Weights::Auto | Weights::Paper => match Weights::paper(task.into()) {
                 Weights::Manual(w) => w,
                 _ => unreachable!("paper weights are a table"),
             },

@@ -42,10 +42,9 @@ pub struct TrainReport {
 
 /// `pve train`: data directory in, model directory out (model, config, log).
 pub fn train(data_dir: &Path, out: &Path, cfg: &TrainConfig, opts: &TrainOptions) -> Result<TrainReport> {
-    let info = Dataset::open(data_dir)?.info;
-    let task = info.collect.task;
-    let cfg = &cfg.clone().resolve(task);
-    cfg.validate(task)?;
+    let task = Dataset::open(data_dir)?.info.task();
+    let cfg = &cfg.clone().resolve(task.builtin);
+    cfg.validate(task.clone())?;
     std::fs::create_dir_all(out)?;
     let data = TrainData::load(data_dir, cfg)?;
     let mut trainer = Trainer::new(cfg.clone(), task, data.size, default_device()?)?;
@@ -111,23 +110,38 @@ fn progress_bar(show: bool, cfg: &TrainConfig) -> indicatif::ProgressBar {
 /// The pipeline sections train reads (`[collect]` for the task its defaults follow).
 pub const SECTIONS: &[&str] = &["train"];
 
-/// `train`: a dataset in (`collect_train`), a model directory out.
+/// `train`: a dataset in (`collect_train` or `import_train`), a model directory out.
 pub struct Train {
     pub cfg: TrainConfig,
+    inputs: &'static [&'static str],
+}
+
+impl Train {
+    /// Train on `collect_train` (the command line names its input so).
+    pub fn new(cfg: TrainConfig) -> Train {
+        Train { cfg, inputs: &["collect_train"] }
+    }
 }
 
 #[derive(Deserialize)]
 struct Sections {
     #[serde(default)]
     train: TrainConfig,
-    collect: crate::data::task::TaskOnly,
+    collect: Option<crate::data::task::TaskOnly>,
 }
 
 pub fn from_pipeline(file: &PipelineFile) -> Result<Vec<Box<dyn Stage>>> {
     let s = file.sections::<Sections>()?;
-    let cfg = s.train.resolve(s.collect.task);
-    cfg.validate(s.collect.task).context("invalid [train] settings")?;
-    Ok(vec![Box::new(Train { cfg })])
+    let task = s.collect.map(|c| c.task);
+    let cfg = s.train.resolve(task);
+    if let Some(t) = task {
+        cfg.validate(t).context("invalid [train] settings")?;
+    }
+    let inputs = match crate::stages::DataStages::of(file)? {
+        crate::stages::DataStages::Collect => &["collect_train"],
+        crate::stages::DataStages::Import => &["import_train"],
+    };
+    Ok(vec![Box::new(Train { cfg, inputs })])
 }
 
 impl Stage for Train {
@@ -135,7 +149,7 @@ impl Stage for Train {
         "train"
     }
     fn inputs(&self) -> &'static [&'static str] {
-        &["collect_train"]
+        self.inputs
     }
     fn config(&self) -> serde_json::Value {
         serde_json::to_value(&self.cfg).expect("train config serialises")
@@ -148,12 +162,12 @@ impl Stage for Train {
         &[outputs::LOG]
     }
     fn can_resume(&self, ctx: &Ctx) -> bool {
-        let Ok(data) = ctx.input("collect_train") else { return false };
+        let Ok(data) = ctx.input(self.inputs[0]) else { return false };
         checkpoint_matches(&ctx.out.join(outputs::CHECKPOINT), &self.cfg, data, &ctx.fingerprints)
     }
     fn run(&self, ctx: &Ctx) -> Result<Summary> {
         let opts = TrainOptions { resume: ctx.resume, progress: ctx.progress, inputs: ctx.fingerprints.clone() };
-        let r = train(ctx.input("collect_train")?, &ctx.out, &self.cfg, &opts)?;
+        let r = train(ctx.input(self.inputs[0])?, &ctx.out, &self.cfg, &opts)?;
         Ok(Summary::line(format!(
             "{} steps ({} in phase 1), validation loss {:.4}, {:.0} s{}",
             r.steps,

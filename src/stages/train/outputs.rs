@@ -12,7 +12,6 @@ use super::batches::TrainData;
 use super::config::TrainConfig;
 use super::trainer::{LogRow, Snapshot, Trainer};
 use crate::data::episode::Episode;
-use crate::data::task::Task;
 use crate::io::safetensors::save_safetensors;
 use crate::model::priors::Prior;
 
@@ -66,7 +65,8 @@ pub const CHECKPOINT: &str = "checkpoint.safetensors";
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct TrainRecord {
     pub format: String,
-    pub task: Task,
+    /// The task's name (a built-in task's or an imported dataset's).
+    pub task: String,
     pub image_size: usize,
     pub data_collect: serde_json::Value,
     /// Fingerprints of the pipeline stages trained on (empty outside a pipeline).
@@ -77,12 +77,11 @@ pub struct TrainRecord {
 
 impl Trainer {
     pub fn record(&self, data_dir: &Path) -> Result<TrainRecord> {
-        let collect = crate::data::dataset::read_dataset_info(data_dir)
-            .map(|i| serde_json::to_value(i.collect))
-            .unwrap_or(Ok(serde_json::Value::Null))?;
+        let collect =
+            crate::data::dataset::read_dataset_info(data_dir).map(|i| i.origin()).unwrap_or(serde_json::Value::Null);
         Ok(TrainRecord {
             format: "pve-train/1".into(),
-            task: self.task,
+            task: self.task.name.clone(),
             image_size: self.enc.shape.image_size,
             data_collect: collect,
             inputs: BTreeMap::new(),
@@ -97,7 +96,7 @@ impl Trainer {
         m.insert("image_size".into(), self.enc.shape.image_size.to_string());
         m.insert("state_dim".into(), self.enc.shape.state_dim.to_string());
         m.insert("alpha".into(), self.cfg.alpha.to_string());
-        m.insert("task".into(), self.task.name().into());
+        m.insert("task".into(), self.task.name.clone());
         m.insert("seed".into(), self.cfg.seed.to_string());
         m.insert(
             "input".into(),
@@ -160,9 +159,10 @@ pub fn checkpoint_matches(path: &Path, cfg: &TrainConfig, data_dir: &Path, input
         let bytes = std::fs::read(path).ok()?;
         let (_, st) = safetensors::SafeTensors::read_metadata(&bytes).ok()?;
         let saved: TrainRecord = serde_json::from_str(st.metadata().as_ref()?.get("record")?).ok()?;
-        let data = serde_json::to_value(crate::data::dataset::read_dataset_info(data_dir).ok()?.collect).ok()?;
-        let same_cfg =
-            serde_json::to_value(&saved.config).ok()? == serde_json::to_value(cfg.clone().resolve(saved.task)).ok()?;
+        let info = crate::data::dataset::read_dataset_info(data_dir).ok()?;
+        let data = info.origin();
+        let same_cfg = serde_json::to_value(&saved.config).ok()?
+            == serde_json::to_value(cfg.clone().resolve(info.task().builtin)).ok()?;
         let same_code = st.metadata().as_ref()?.get("code").map(String::as_str)
             == Some(crate::pipeline::code_hash::of("stages::train"));
         Some(same_cfg && saved.data_collect == data && same_code && &saved.inputs == inputs)

@@ -13,7 +13,7 @@ use super::batches::{Batch, TRAIN_STREAM, TrainData, VALIDATION_STREAM, sample_b
 use super::config::{TrainConfig, Weights};
 use super::outputs::snapshot_frames;
 use crate::data::episode::Episode;
-use crate::data::task::Task;
+use crate::data::task::TaskInfo;
 use crate::model::adam::Adam;
 use crate::model::encoder::{Encoder, EncoderShape};
 use crate::model::priors::{self, Prior};
@@ -121,7 +121,7 @@ pub struct Snapshot {
 
 pub struct Trainer {
     pub cfg: TrainConfig,
-    pub task: Task,
+    pub task: TaskInfo,
     pub enc: Encoder,
     pub adam: Adam,
     pub progress: Progress,
@@ -129,9 +129,10 @@ pub struct Trainer {
 }
 
 impl Trainer {
-    pub fn new(cfg: TrainConfig, task: Task, image_size: usize, device: Device) -> Result<Trainer> {
-        let cfg = cfg.resolve(task);
-        cfg.validate(task)?;
+    pub fn new(cfg: TrainConfig, task: impl Into<TaskInfo>, image_size: usize, device: Device) -> Result<Trainer> {
+        let task = task.into();
+        let cfg = cfg.resolve(task.builtin);
+        cfg.validate(task.clone())?;
         let shape = EncoderShape { image_size, state_dim: cfg.state_dim };
         let enc = Encoder::new(shape, cfg.seed, DType::F32, &device)?;
         let adam = Adam::new(&enc.params, cfg.learning_rate)?;
@@ -182,7 +183,7 @@ impl Trainer {
     /// alpha ramp for the velocity priors.
     fn auto_weights(&mut self, norms: &BTreeMap<Prior, f64>) {
         let Some(&variation) = norms.get(&Prior::Variation) else { return };
-        let m = self.cfg.active(self.task).iter().filter(|p| **p != Prior::Variation).count().max(1);
+        let m = self.cfg.active(self.task.builtin).iter().filter(|p| **p != Prior::Variation).count().max(1);
         let reference = variation / m as f64;
         let warming = self.progress.phase == 1 && self.progress.step < self.cfg.auto_warmup as u64;
         let ramping = self.alpha() < self.cfg.alpha;
@@ -228,7 +229,7 @@ impl Trainer {
 
     fn step_here(&mut self, batch: &Batch, measure: bool) -> Result<LogRow> {
         let alpha = self.alpha();
-        let active = self.cfg.active(self.task);
+        let active = self.cfg.active(self.task.builtin);
         let ls = losses(&self.enc, batch, alpha, &active)?;
         for (p, l) in &ls {
             let v = scalar(l)?;
@@ -317,7 +318,7 @@ impl Trainer {
         let mut sum = 0.0;
         for i in 0..self.cfg.validation_batches {
             let batch = sample_batch(episodes, &self.cfg, VALIDATION_STREAM, i as u64, &self.device)?;
-            let ls = losses(&self.enc, &batch, self.alpha(), &self.cfg.active(self.task))?;
+            let ls = losses(&self.enc, &batch, self.alpha(), &self.cfg.active(self.task.builtin))?;
             sum += scalar(&weighted_sum(&ls, reference)?)?;
         }
         Ok(sum / self.cfg.validation_batches.max(1) as f64)
