@@ -298,10 +298,12 @@ fn corrupt_truncated_and_foreign_files_are_rejected() {
     std::fs::write(&text, "hello").unwrap();
     assert_fails(&["inspect", text.to_str().unwrap()], "not an MCAP file");
 
-    // An MCAP file from another tool: no pve metadata.
+    // An MCAP file from another tool (no pve metadata): inspect lists its channels.
     let foreign = tmp.path().join("foreign.mcap");
     write_foreign(&foreign, None);
-    assert_fails(&["inspect", foreign.to_str().unwrap()], "not written by pve collect");
+    let out = Command::new(env!("CARGO_BIN_EXE_pve")).arg("inspect").arg(&foreign).output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success() && text.contains("not written by pve collect") && text.contains("/camera/front"), "{text}");
     // pve metadata, but /state carries another schema.
     let (info_map, _) = pve_metadata(&dir.join("episodes-00000.mcap"));
     let other = tmp.path().join("other_schema.mcap");

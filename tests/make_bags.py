@@ -9,7 +9,8 @@ checked against the known true state:
             (JPEG), plus JSON channels /cmd {"effort": [a]} and /joint_states
   foxglove-json   the same with foxglove.CompressedImage in JSON (base64 data)
 
-usage: make_bags.py DATASET OUT.mcap FORMAT [--raw ENCODING] [--quality Q] [--chunk-size B] [--backwards]
+usage: make_bags.py DATASET OUT.mcap FORMAT [--raw ENCODING] [--quality Q] [--subsampling 444|422|420]
+                    [--chunk-size B] [--backwards]
 """
 import argparse
 import base64
@@ -61,10 +62,15 @@ def episodes(dataset: Path):
     return [(t, s["rgb"], s["size"], s["qpos"], s["qvel"], s["action"]) for t, s in sorted(steps.items())]
 
 
+SUBSAMPLING = {"444": 0, "422": 1, "420": 2}
+OPTIONS = {"quality": 95, "subsampling": "444"}
+
+
 def jpeg(rgb, size, quality):
     buf = io.BytesIO()
-    # 4:4:4 (no chroma subsampling): the test compares the decoded frames with the rendered ones.
-    Image.frombytes("RGB", (size, size), rgb).save(buf, format="JPEG", quality=quality, subsampling=0)
+    # 4:4:4 by default (no chroma subsampling): the tests compare decoded and rendered frames.
+    Image.frombytes("RGB", (size, size), rgb).save(
+        buf, format="JPEG", quality=quality, subsampling=SUBSAMPLING[OPTIONS["subsampling"]])
     return buf.getvalue()
 
 
@@ -140,9 +146,11 @@ def main():
     ap.add_argument("format", choices=["ros2", "foxglove", "foxglove-json"])
     ap.add_argument("--raw", help="sensor_msgs/msg/Image with this encoding instead of JPEG")
     ap.add_argument("--quality", type=int, default=95)
+    ap.add_argument("--subsampling", choices=sorted(SUBSAMPLING), default="444", help="JPEG chroma subsampling")
     ap.add_argument("--chunk-size", type=int, default=1024 * 1024, help="MCAP chunk size, bytes (ros2)")
     ap.add_argument("--backwards", action="store_true", help="one step 0.1 s back in log time")
     a = ap.parse_args()
+    OPTIONS["subsampling"] = a.subsampling
     steps = episodes(a.dataset)
     if a.format == "ros2":
         write_ros2(steps, a.out, a.raw, a.quality, a.backwards, a.chunk_size)

@@ -270,6 +270,7 @@ fn shipped_pipelines_parse() {
             "cartpole-static",
             "pendulum",
             "pendulum-auto",
+            "pendulum-ros2",
             "quick",
             "smoke"
         ]

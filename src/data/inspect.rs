@@ -19,8 +19,11 @@ pub fn inspect(path: &Path) -> Result<String> {
         let first = ds.files()[0].clone();
         (mcap_file::read_info(&first)?, eps, files)
     } else {
-        if let Err(e) = mcap_file::read_info(path) {
-            return channels(path, &format!("{e:#}"));
+        match mcap_file::read_info(path) {
+            // Another tool's file (no `pve` metadata record): its channels.
+            Err(e) if !mcap_file::has_pve_metadata(path) => return channels(path, &format!("{e:#}")),
+            Err(e) => return Err(e),
+            Ok(_) => {}
         }
         let (info, eps) = mcap_file::read(path)?;
         (info, eps, 1)
@@ -108,15 +111,13 @@ pub fn channels(path: &Path, why_not_pve: &str) -> Result<String> {
     anyhow::ensure!(buf.starts_with(mcap::MAGIC), "{}: not an MCAP file (bad magic bytes)", path.display());
     // (schema, schema encoding, message encoding, count, first, last) by topic.
     let mut topics: BTreeMap<String, (String, String, String, u64, u64, u64)> = BTreeMap::new();
-    let mut error = None;
-    for m in mcap::MessageStream::new(&buf)? {
-        let m = match m {
-            Ok(m) => m,
-            Err(e) => {
-                error = Some(e.to_string());
-                break;
-            }
-        };
+    for (n, m) in mcap::MessageStream::new(&buf)?.enumerate() {
+        let m = m.map_err(|e| {
+            anyhow::anyhow!(
+                "{}: corrupt or truncated MCAP file after {n} messages: {e} (pve import --skip-corrupt imports what precedes)",
+                path.display()
+            )
+        })?;
         let c = &m.channel;
         let t = topics.entry(c.topic.clone()).or_insert_with(|| {
             let (name, enc) = c.schema.as_ref().map_or(("(none)".into(), "".into()), |s| (s.name.clone(), s.encoding.clone()));
@@ -138,9 +139,6 @@ pub fn channels(path: &Path, why_not_pve: &str) -> Result<String> {
         let span = (last - first) as f64 * 1e-9;
         let rate = if *n > 1 && span > 0.0 { (*n - 1) as f64 / span } else { 0.0 };
         let _ = writeln!(out, "  {topic:<32} {schema:<34} {senc:<10} {menc:<9} {n:>9} {span:>9.2} {rate:>8.1}");
-    }
-    if let Some(e) = error {
-        let _ = writeln!(out, "  stopped reading: {e} (pve import --skip-corrupt imports what precedes)");
     }
     Ok(out)
 }

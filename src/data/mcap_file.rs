@@ -245,6 +245,13 @@ pub fn read_info(path: &Path) -> Result<FileInfo> {
     info_of(&buf).with_context(|| format!("{}: not a valid pve episode file", path.display()))
 }
 
+/// Whether `path` is an MCAP file with a readable summary that indexes a `pve` metadata record
+/// (written by pve, whatever else may be wrong with it).
+pub fn has_pve_metadata(path: &Path) -> bool {
+    let Ok(buf) = std::fs::read(path) else { return false };
+    matches!(mcap::Summary::read(&buf), Ok(Some(s)) if s.metadata_indexes.iter().any(|m| m.name == METADATA_NAME))
+}
+
 fn info_of(buf: &[u8]) -> Result<FileInfo> {
     ensure!(buf.starts_with(mcap::MAGIC), "not an MCAP file (bad magic bytes)");
     let summary = match mcap::Summary::read(buf) {

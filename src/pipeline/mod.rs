@@ -11,6 +11,7 @@ use crate::stages::REGISTRY;
 
 pub mod code_hash;
 pub mod code_identity;
+pub mod data_stages;
 pub mod runner;
 pub mod stamps;
 

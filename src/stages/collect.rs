@@ -20,6 +20,7 @@ use crate::data::mcap_file::{self, FileInfo};
 use crate::data::sim::{self, Simulator};
 use crate::data::task::Task;
 use crate::stage::{Ctx, PipelineFile, Stage, Summary};
+use crate::pipeline::data_stages::DataStages;
 
 /// `K/N`: the K-th (0-based) of N contiguous, near-equal runs of files.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -352,7 +353,7 @@ fn default_episodes_per_file() -> u32 {
 
 /// The two splits of the pipeline's `[collect]` section.
 pub fn from_pipeline(file: &PipelineFile) -> Result<Vec<Box<dyn Stage>>> {
-    if crate::stages::DataStages::of(file)? != crate::stages::DataStages::Collect {
+    if DataStages::of(file)? != DataStages::Collect {
         return Ok(vec![]);
     }
     let c = file.sections::<Sections>()?.collect;

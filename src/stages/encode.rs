@@ -19,6 +19,7 @@ use crate::data::task::{Task, TaskInfo};
 use crate::model::encoder::{Encoder, EncoderShape};
 use crate::model::priors;
 use crate::stage::{Ctx, PipelineFile, Stage, Summary};
+use crate::pipeline::data_stages::DataStages;
 
 /// The splits and encoders `encode/` holds: `<encoder>_<split>.parquet`.
 pub const ENCODERS: [&str; 2] = ["trained", "random"];
@@ -269,9 +270,9 @@ impl Default for Encode {
 }
 
 pub fn from_pipeline(file: &PipelineFile) -> Result<Vec<Box<dyn Stage>>> {
-    let inputs: &'static [&'static str] = match crate::stages::DataStages::of(file)? {
-        crate::stages::DataStages::Collect => &["train", "collect_train", "collect_test"],
-        crate::stages::DataStages::Import => &["train", "import_train", "import_test"],
+    let inputs: &'static [&'static str] = match DataStages::of(file)? {
+        DataStages::Collect => &["train", "collect_train", "collect_test"],
+        DataStages::Import => &["train", "import_train", "import_test"],
     };
     Ok(vec![Box::new(Encode { inputs })])
 }

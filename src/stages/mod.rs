@@ -1,7 +1,7 @@
 //! The pipeline's stages, one module each, every one a [`Stage`]. A new stage is a new module
 //! here plus one line in [`REGISTRY`]; its code hash is derived from its module (build.rs).
 
-use anyhow::{Result, bail};
+use anyhow::Result;
 
 use crate::stage::{PipelineFile, Stage};
 
@@ -26,22 +26,3 @@ pub const REGISTRY: &[(&[&str], Build)] = &[
     (nfq::SECTIONS, nfq::from_pipeline),
     (viz::SECTIONS, viz::from_pipeline),
 ];
-
-/// Where a pipeline's episodes come from: `[collect]` (simulated: stages `collect_train`,
-/// `collect_test`) or `[import]` (recorded logs: `import_train`, `import_test`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum DataStages {
-    Collect,
-    Import,
-}
-
-impl DataStages {
-    pub fn of(file: &PipelineFile) -> Result<DataStages> {
-        match (file.has("collect"), file.has("import")) {
-            (true, false) => Ok(DataStages::Collect),
-            (false, true) => Ok(DataStages::Import),
-            (true, true) => bail!("a pipeline has [collect] (simulated episodes) or [import] (recorded logs), not both"),
-            (false, false) => bail!("a pipeline needs [collect] (simulated episodes) or [import] (recorded logs)"),
-        }
-    }
-}

@@ -22,6 +22,7 @@ use crate::data::dataset::Dataset;
 use crate::io::plot;
 use crate::stage::{Ctx, PipelineFile, Stage, Summary};
 use crate::stages::encode;
+use crate::pipeline::data_stages::DataStages;
 
 pub const RECORDING: &str = "recording.rrd";
 pub const PCA_JSON: &str = "pca.json";
@@ -444,10 +445,10 @@ struct Sections {
 
 pub fn from_pipeline(file: &PipelineFile) -> Result<Vec<Box<dyn Stage>>> {
     let cfg = file.sections::<Sections>()?.viz;
-    let inputs: &'static [&'static str] = match crate::stages::DataStages::of(file)? {
-        crate::stages::DataStages::Collect => &["train", "collect_test", "encode", "nfq"],
+    let inputs: &'static [&'static str] = match DataStages::of(file)? {
+        DataStages::Collect => &["train", "collect_test", "encode", "nfq"],
         // NFQ needs a simulator: an imported dataset has none.
-        crate::stages::DataStages::Import => &["train", "import_test", "encode"],
+        DataStages::Import => &["train", "import_test", "encode"],
     };
     Ok(vec![Box::new(Viz { cfg, inputs })])
 }

@@ -23,6 +23,7 @@ pub use batches::{Batch, TrainData, sample_batch};
 pub use config::{Convergence, TrainConfig, Weights};
 pub use outputs::{CHECKPOINT, CONFIG, LOG, MODEL, SNAPSHOTS, TrainRecord, checkpoint_matches, read_log};
 use outputs::{write_log, write_snapshots};
+use crate::pipeline::data_stages::DataStages;
 pub use trainer::{LogRow, Progress, Snapshot, Trainer, losses, weighted_sum};
 
 pub struct TrainOptions {
@@ -137,9 +138,9 @@ pub fn from_pipeline(file: &PipelineFile) -> Result<Vec<Box<dyn Stage>>> {
     if let Some(t) = task {
         cfg.validate(t).context("invalid [train] settings")?;
     }
-    let inputs = match crate::stages::DataStages::of(file)? {
-        crate::stages::DataStages::Collect => &["collect_train"],
-        crate::stages::DataStages::Import => &["import_train"],
+    let inputs = match DataStages::of(file)? {
+        DataStages::Collect => &["collect_train"],
+        DataStages::Import => &["import_train"],
     };
     Ok(vec![Box::new(Train { cfg, inputs })])
 }
