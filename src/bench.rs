@@ -192,7 +192,14 @@ pub fn nfq_bench(transitions: usize, epochs: usize, rounds: usize) -> Result<Str
 /// Import throughput: a ROS 2 bag (cdr `sensor_msgs/msg/CompressedImage` JPEG frames of
 /// `width` x `height` and `std_msgs/msg/Float64` actions at 20 Hz) imported to `size` px
 /// frames: read, align, decode, crop, resize, write the dataset. Median over `rounds`.
-pub fn import_bench(frames: usize, width: u32, height: u32, size: u32, rounds: usize, keep: Option<&Path>) -> Result<String> {
+pub fn import_bench(
+    frames: usize,
+    width: u32,
+    height: u32,
+    size: u32,
+    rounds: usize,
+    keep: Option<&Path>,
+) -> Result<String> {
     use crate::data::import::{self, ImportConfig};
     anyhow::ensure!(frames >= 20 && rounds >= 1, "need at least 20 frames and 1 round");
     let dir = scratch_dir(9000);
@@ -319,7 +326,8 @@ fn write_bench_bag(path: &Path, frames: usize, width: u32, height: u32) -> Resul
         total += jpeg.len();
         m.extend((jpeg.len() as u32).to_le_bytes());
         m.extend(jpeg);
-        let header = |channel_id| mcap::records::MessageHeader { channel_id, sequence: i as u32, log_time: t, publish_time: t };
+        let header =
+            |channel_id| mcap::records::MessageHeader { channel_id, sequence: i as u32, log_time: t, publish_time: t };
         w.write_to_known_channel(&header(image_ch), &m)?;
         let mut a = vec![0u8, 1, 0, 0];
         a.extend(((i as f64 * 0.1).sin()).to_le_bytes());

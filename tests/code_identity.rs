@@ -62,7 +62,15 @@ fn build_rs_hashed_every_stage_as_this_test_does() {
     let stages = code_identity::modules_in(&manifest(), "stages").unwrap();
     assert_eq!(
         stages,
-        ["stages::collect", "stages::encode", "stages::import", "stages::nfq", "stages::probe", "stages::train", "stages::viz"]
+        [
+            "stages::collect",
+            "stages::encode",
+            "stages::import",
+            "stages::nfq",
+            "stages::probe",
+            "stages::train",
+            "stages::viz"
+        ]
     );
     for module in stages {
         let stage = module.strip_prefix("stages::").unwrap();

@@ -303,7 +303,10 @@ fn corrupt_truncated_and_foreign_files_are_rejected() {
     write_foreign(&foreign, None);
     let out = Command::new(env!("CARGO_BIN_EXE_pve")).arg("inspect").arg(&foreign).output().unwrap();
     let text = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success() && text.contains("not written by pve collect") && text.contains("/camera/front"), "{text}");
+    assert!(
+        out.status.success() && text.contains("not written by pve collect") && text.contains("/camera/front"),
+        "{text}"
+    );
     // pve metadata, but /state carries another schema.
     let (info_map, _) = pve_metadata(&dir.join("episodes-00000.mcap"));
     let other = tmp.path().join("other_schema.mcap");

@@ -35,7 +35,14 @@ impl Logs {
     fn bag(&self, name: &str, format: &str, extra: &[&str]) -> PathBuf {
         let out = self.tmp.path().join(name);
         let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/make_bags.py");
-        let o = Command::new(common::python()).arg(script).arg(&self.native).arg(&out).arg(format).args(extra).output().unwrap();
+        let o = Command::new(common::python())
+            .arg(script)
+            .arg(&self.native)
+            .arg(&out)
+            .arg(format)
+            .args(extra)
+            .output()
+            .unwrap();
         assert!(o.status.success(), "make_bags.py failed:\n{}", String::from_utf8_lossy(&o.stderr));
         out
     }
@@ -136,7 +143,12 @@ fn jpeg_frames_agree_across_ros2_foxglove_and_json() {
         assert!(x.images == y.images && y.images == z.images, "episode {}", x.id);
     }
     // And close to the rendered frames (JPEG quality 95, 4:4:4).
-    let diff: f64 = a.iter().zip(&native).flat_map(|(x, y)| x.images.iter().zip(&y.images)).map(|(p, q)| (*p as f64 - *q as f64).abs()).sum::<f64>()
+    let diff: f64 = a
+        .iter()
+        .zip(&native)
+        .flat_map(|(x, y)| x.images.iter().zip(&y.images))
+        .map(|(p, q)| (*p as f64 - *q as f64).abs())
+        .sum::<f64>()
         / native.iter().map(|e| e.images.len()).sum::<usize>() as f64;
     assert!(diff < 2.0, "mean absolute difference {diff:.2} of 255");
     // Downscaled on import (32 -> 16 px): with a full decode, the 2 x 2 block means of the
@@ -145,7 +157,12 @@ fn jpeg_frames_agree_across_ros2_foxglove_and_json() {
     small.size = 16;
     small.jpeg_scaling = false;
     let s = logs.import(&small, "small-full").unwrap();
-    let worst = s.iter().zip(&block_means(&a)).flat_map(|(x, y)| x.images.iter().zip(&y.images)).map(|(p, q)| p.abs_diff(*q)).max();
+    let worst = s
+        .iter()
+        .zip(&block_means(&a))
+        .flat_map(|(x, y)| x.images.iter().zip(&y.images))
+        .map(|(p, q)| p.abs_diff(*q))
+        .max();
     assert!(worst <= Some(1), "worst pixel difference {worst:?}");
     small.jpeg_scaling = true;
     let s = logs.import(&small, "small-dct").unwrap();
@@ -180,8 +197,12 @@ fn block_means(eps: &[Episode]) -> Vec<Episode> {
 
 fn mean_abs_diff(a: &[Episode], b: &[Episode]) -> f64 {
     let n: usize = b.iter().map(|e| e.images.len()).sum();
-    let sum: f64 =
-        a.iter().zip(b).flat_map(|(x, y)| x.images.iter().zip(&y.images)).map(|(p, q)| (*p as f64 - *q as f64).abs()).sum();
+    let sum: f64 = a
+        .iter()
+        .zip(b)
+        .flat_map(|(x, y)| x.images.iter().zip(&y.images))
+        .map(|(p, q)| (*p as f64 - *q as f64).abs())
+        .sum();
     sum / n as f64
 }
 
@@ -195,7 +216,8 @@ fn area_filter_on_lossless_frames_is_the_block_mean() {
     let eps = logs.import(&cfg, "raw16").unwrap();
     let want = block_means(&native);
     // Exact up to rounding (the filter sums in f32).
-    let worst = eps.iter().zip(&want).flat_map(|(x, y)| x.images.iter().zip(&y.images)).map(|(p, q)| p.abs_diff(*q)).max();
+    let worst =
+        eps.iter().zip(&want).flat_map(|(x, y)| x.images.iter().zip(&y.images)).map(|(p, q)| p.abs_diff(*q)).max();
     assert!(worst <= Some(1), "worst pixel difference {worst:?}");
     // A crop: the right half's top 16 x 16 is taken as is.
     cfg.crop = Some([16, 0, 16, 16]);
@@ -225,7 +247,12 @@ fn ticks_follow_the_period_and_gaps_split_episodes() {
     let r = import::import(&cfg, &logs.tmp.path().join("long")).unwrap();
     assert_eq!((r.episodes, r.dropped["tail shorter than steps"]), (2, 20));
     let md = std::fs::read_to_string(logs.tmp.path().join("long/import.md")).unwrap();
-    assert!(md.contains("| /camera/image_raw/compressed | image | sensor_msgs/msg/CompressedImage | cdr | 120 | 100 | 20 |"), "{md}");
+    assert!(
+        md.contains(
+            "| /camera/image_raw/compressed | image | sensor_msgs/msg/CompressedImage | cdr | 120 | 100 | 20 |"
+        ),
+        "{md}"
+    );
 }
 
 #[test]
@@ -283,13 +310,22 @@ fn bad_logs_are_clear_errors() {
     // The command line leaves nothing behind on failure.
     let out = logs.tmp.path().join("cli-out");
     let cfg_file = logs.tmp.path().join("source.toml");
-    let mut text = toml::to_string(&ImportConfig { image: import::config::ImageSource { topic: "/nope".into() }, ..good.clone() }).unwrap();
+    let mut text =
+        toml::to_string(&ImportConfig { image: import::config::ImageSource { topic: "/nope".into() }, ..good.clone() })
+            .unwrap();
     text = text.replace("[image]", "[image]");
     std::fs::write(&cfg_file, text).unwrap();
     let o = Command::new(BIN).args(["import", "--config"]).arg(&cfg_file).arg("--out").arg(&out).output().unwrap();
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("no messages on topic /nope"));
-    assert!(!out.exists() && std::fs::read_dir(logs.tmp.path()).unwrap().all(|e| !e.unwrap().file_name().to_string_lossy().contains("cli-out.partial")));
+    assert!(
+        !out.exists()
+            && std::fs::read_dir(logs.tmp.path()).unwrap().all(|e| !e
+                .unwrap()
+                .file_name()
+                .to_string_lossy()
+                .contains("cli-out.partial"))
+    );
 }
 
 #[test]
@@ -299,7 +335,9 @@ fn inspect_lists_any_mcap_channels() {
     let o = Command::new(BIN).arg("inspect").arg(&bag).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let text = String::from_utf8_lossy(&o.stdout);
-    for want in ["/camera/image_raw/compressed", "sensor_msgs/msg/CompressedImage", "ros2msg", "cdr", "/cmd_vel", "120", "20.0"] {
+    for want in
+        ["/camera/image_raw/compressed", "sensor_msgs/msg/CompressedImage", "ros2msg", "cdr", "/cmd_vel", "120", "20.0"]
+    {
         assert!(text.contains(want), "inspect lacks '{want}':\n{text}");
     }
 }
@@ -313,8 +351,12 @@ fn pipeline_imports_trains_and_probes() {
     let cfg = ros2_config(&bag, "/camera/image_raw/compressed");
     let mut import = toml::Table::try_from(&cfg).unwrap();
     import.remove("files");
-    let mut import_text = toml::to_string(&toml::Table::from_iter([("import".to_string(), toml::Value::Table(import))])).unwrap();
-    import_text.push_str(&format!("\n[import.train]\nfiles = [\"{}\"]\n\n[import.test]\nfiles = [\"jpeg.mcap\"]\n", bag.display()));
+    let mut import_text =
+        toml::to_string(&toml::Table::from_iter([("import".to_string(), toml::Value::Table(import))])).unwrap();
+    import_text.push_str(&format!(
+        "\n[import.train]\nfiles = [\"{}\"]\n\n[import.test]\nfiles = [\"jpeg.mcap\"]\n",
+        bag.display()
+    ));
     let text = format!(
         "[experiment]\nname = \"logs\"\n\n{import_text}\n[train]\nbatch_sequences = 4\nramp_steps = 5\neval_every = 10\nlog_every = 5\n\
          checkpoint_every = 10\nvalidation_batches = 1\nphase1 = {{ min_steps = 10, max_steps = 20 }}\n\
@@ -342,5 +384,9 @@ fn pipeline_imports_trains_and_probes() {
     // NFQ needs a simulator.
     std::fs::write(&file, format!("{text}\n[nfq]\ntrials = 1\n")).unwrap();
     let o = Command::new(BIN).arg("status").arg(&file).arg("--root").arg(&root).output().unwrap();
-    assert!(String::from_utf8_lossy(&o.stderr).contains("[nfq] needs a simulated task"), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("[nfq] needs a simulated task"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
 }

@@ -121,12 +121,9 @@ impl DatasetInfo {
     pub fn task(&self) -> TaskInfo {
         match (&self.collect, &self.import) {
             (Some(c), _) => c.task.into(),
-            (None, Some(i)) => TaskInfo {
-                name: i.task.clone(),
-                builtin: None,
-                action_dim: i.action_dim,
-                targets: i.targets.clone(),
-            },
+            (None, Some(i)) => {
+                TaskInfo { name: i.task.clone(), builtin: None, action_dim: i.action_dim, targets: i.targets.clone() }
+            }
             (None, None) => unreachable!("checked by read_dataset_info"),
         }
     }

@@ -120,7 +120,8 @@ pub fn channels(path: &Path, why_not_pve: &str) -> Result<String> {
         })?;
         let c = &m.channel;
         let t = topics.entry(c.topic.clone()).or_insert_with(|| {
-            let (name, enc) = c.schema.as_ref().map_or(("(none)".into(), "".into()), |s| (s.name.clone(), s.encoding.clone()));
+            let (name, enc) =
+                c.schema.as_ref().map_or(("(none)".into(), "".into()), |s| (s.name.clone(), s.encoding.clone()));
             (name, enc, c.message_encoding.clone(), 0, m.log_time, m.log_time)
         });
         t.3 += 1;

@@ -18,7 +18,9 @@ impl DataStages {
         match (file.has("collect"), file.has("import")) {
             (true, false) => Ok(DataStages::Collect),
             (false, true) => Ok(DataStages::Import),
-            (true, true) => bail!("a pipeline has [collect] (simulated episodes) or [import] (recorded logs), not both"),
+            (true, true) => {
+                bail!("a pipeline has [collect] (simulated episodes) or [import] (recorded logs), not both")
+            }
             (false, false) => bail!("a pipeline needs [collect] (simulated episodes) or [import] (recorded logs)"),
         }
     }

@@ -19,8 +19,8 @@ use crate::data::episode::{self, Episode};
 use crate::data::mcap_file::{self, FileInfo};
 use crate::data::sim::{self, Simulator};
 use crate::data::task::Task;
-use crate::stage::{Ctx, PipelineFile, Stage, Summary};
 use crate::pipeline::data_stages::DataStages;
+use crate::stage::{Ctx, PipelineFile, Stage, Summary};
 
 /// `K/N`: the K-th (0-based) of N contiguous, near-equal runs of files.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

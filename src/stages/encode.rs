@@ -18,8 +18,8 @@ use crate::data::episode::Episode;
 use crate::data::task::{Task, TaskInfo};
 use crate::model::encoder::{Encoder, EncoderShape};
 use crate::model::priors;
-use crate::stage::{Ctx, PipelineFile, Stage, Summary};
 use crate::pipeline::data_stages::DataStages;
+use crate::stage::{Ctx, PipelineFile, Stage, Summary};
 
 /// The splits and encoders `encode/` holds: `<encoder>_<split>.parquet`.
 pub const ENCODERS: [&str; 2] = ["trained", "random"];

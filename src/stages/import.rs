@@ -29,7 +29,9 @@ pub fn from_pipeline(file: &PipelineFile) -> Result<Vec<Box<dyn Stage>>> {
     let mut stages: Vec<Box<dyn Stage>> = Vec::new();
     let mut splits = Vec::new();
     for split in ["train", "test"] {
-        let t = common.remove(split).with_context(|| format!("[import.{split}] is missing: it lists the {split} split's files"))?;
+        let t = common
+            .remove(split)
+            .with_context(|| format!("[import.{split}] is missing: it lists the {split} split's files"))?;
         splits.push((split, t));
     }
     ensure!(!common.contains_key("files"), "import.files: name the files in [import.train] and [import.test]");

@@ -20,9 +20,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::data::dataset::Dataset;
 use crate::io::plot;
+use crate::pipeline::data_stages::DataStages;
 use crate::stage::{Ctx, PipelineFile, Stage, Summary};
 use crate::stages::encode;
-use crate::pipeline::data_stages::DataStages;
 
 pub const RECORDING: &str = "recording.rrd";
 pub const PCA_JSON: &str = "pca.json";

@@ -107,10 +107,16 @@ fn check_protobuf(desc: &MessageDescriptor, path: &FieldPath) -> Result<()> {
             }
             Seg::Field(name) => {
                 ensure!(!list, "field path '{path}': a list needs an index before '.{name}'");
-                let m = msg.take().with_context(|| format!("field path '{path}': '{name}' is inside a non-message field"))?;
+                let m = msg
+                    .take()
+                    .with_context(|| format!("field path '{path}': '{name}' is inside a non-message field"))?;
                 let f = m.get_field_by_name(name).with_context(|| {
                     let names: Vec<String> = m.fields().map(|f| f.name().to_string()).collect();
-                    format!("field path '{path}': {} has no field '{name}' (it has {})", m.full_name(), names.join(", "))
+                    format!(
+                        "field path '{path}': {} has no field '{name}' (it has {})",
+                        m.full_name(),
+                        names.join(", ")
+                    )
                 })?;
                 list = f.is_list();
                 if let Kind::Message(sub) = f.kind() {
@@ -160,7 +166,9 @@ fn json_get<'a>(root: &'a serde_json::Value, path: &FieldPath) -> Result<Value<'
     let mut v = root;
     for seg in &path.segs {
         v = match seg {
-            Seg::Field(name) => v.get(name.as_str()).with_context(|| format!("field path '{path}': no field '{name}'"))?,
+            Seg::Field(name) => {
+                v.get(name.as_str()).with_context(|| format!("field path '{path}': no field '{name}'"))?
+            }
             Seg::Index(i) => {
                 let items = v.as_array().with_context(|| format!("field path '{path}': not a list at [{i}]"))?;
                 check_index(path, *i, items.len())?;

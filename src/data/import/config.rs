@@ -128,7 +128,8 @@ impl ImportConfig {
     /// Reads a config file; relative file paths become relative to its directory.
     pub fn load(path: &Path) -> Result<ImportConfig> {
         let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-        let cfg: ImportConfig = toml::from_str(&text).with_context(|| format!("{}: not a valid import config", path.display()))?;
+        let cfg: ImportConfig =
+            toml::from_str(&text).with_context(|| format!("{}: not a valid import config", path.display()))?;
         Ok(cfg.relative_to(path.parent().unwrap_or(Path::new("."))))
     }
 
@@ -149,7 +150,11 @@ impl ImportConfig {
         ensure!(self.gap > 0.0 && self.gap.is_finite(), "gap = {}: expected seconds > 0", self.gap);
         ensure!((2..=100_000).contains(&self.steps), "steps = {}: expected 2 to 100000", self.steps);
         crate::data::sim::check_size(self.size as usize).context("size")?;
-        ensure!((1..=100_000).contains(&self.episodes_per_file), "episodes_per_file = {}: expected 1 to 100000", self.episodes_per_file);
+        ensure!(
+            (1..=100_000).contains(&self.episodes_per_file),
+            "episodes_per_file = {}: expected 1 to 100000",
+            self.episodes_per_file
+        );
         if let Some(c) = self.crop {
             ensure!(c[2] > 0 && c[3] > 0, "crop = {c:?}: width and height must be > 0");
         }
@@ -162,7 +167,11 @@ impl ImportConfig {
         }
         for (i, t) in self.targets.iter().enumerate() {
             ensure!(is_name(&t.name), "targets[{i}].name = '{}': expected letters, digits, '_' or '-'", t.name);
-            ensure!(!self.targets[..i].iter().any(|u| u.name == t.name), "targets[{i}].name = '{}' is listed twice", t.name);
+            ensure!(
+                !self.targets[..i].iter().any(|u| u.name == t.name),
+                "targets[{i}].name = '{}' is listed twice",
+                t.name
+            );
             FieldPath::parse(&t.field).with_context(|| format!("targets[{i}].field"))?;
         }
         if let Some(r) = &self.reward {

@@ -145,13 +145,23 @@ fn jpeg(data: &[u8], crop: Option<Crop>, size: usize, jpeg_scaling: bool, out: &
         let c = crop_in(crop, w as u32, h as u32)?;
         // The largest reduction that keeps the crop at least `size` pixels in both axes.
         let mut scale = 1;
-        while jpeg_scaling && scale < 8 && (c[2] / (scale * 2)) as usize >= size && (c[3] / (scale * 2)) as usize >= size {
+        while jpeg_scaling
+            && scale < 8
+            && (c[2] / (scale * 2)) as usize >= size
+            && (c[3] / (scale * 2)) as usize >= size
+        {
             scale *= 2;
         }
         // Asked for this size, libjpeg-turbo decodes at the DCT scale 1/scale.
         let (sw, sh) = (w.div_ceil(scale as usize), h.div_ceil(scale as usize));
         let mut rgb = vec![0u8; sw * sh * 3];
-        let image = turbojpeg::Image { pixels: &mut rgb[..], width: sw, pitch: sw * 3, height: sh, format: turbojpeg::PixelFormat::RGB };
+        let image = turbojpeg::Image {
+            pixels: &mut rgb[..],
+            width: sw,
+            pitch: sw * 3,
+            height: sh,
+            format: turbojpeg::PixelFormat::RGB,
+        };
         dec.decompress(data, image).context("corrupt JPEG data")?;
         let (f, g) = (sw as f64 / w as f64, sh as f64 / h as f64);
         resize_area(&rgb, sw, [c[0] as f64 * f, c[1] as f64 * g, c[2] as f64 * f, c[3] as f64 * g], size, out);
@@ -220,7 +230,8 @@ mod tests {
         let rgb: Vec<u8> = (0..16u8).flat_map(|i| [i * 10, 0, 255]).collect();
         let mut out = vec![0; 2 * 2 * 3];
         resize_area(&rgb, 4, [0.0, 0.0, 4.0, 4.0], 2, &mut out);
-        let mean = |a: u8, b: u8, c: u8, d: u8| ((a as f32 + b as f32 + c as f32 + d as f32) * 10.0 / 4.0).round() as u8;
+        let mean =
+            |a: u8, b: u8, c: u8, d: u8| ((a as f32 + b as f32 + c as f32 + d as f32) * 10.0 / 4.0).round() as u8;
         assert_eq!(out[0], mean(0, 1, 4, 5));
         assert_eq!(out[3], mean(2, 3, 6, 7));
         assert_eq!(out[6], mean(8, 9, 12, 13));

@@ -32,7 +32,8 @@ impl FieldPath {
             segs.push(Seg::Field(name.to_string()));
             while !rest.is_empty() {
                 let close = rest.find(']').ok_or_else(|| bad("unclosed '['"))?;
-                let index = rest[1..close].parse().map_err(|_| bad(&format!("'{}' is not an index", &rest[1..close])))?;
+                let index =
+                    rest[1..close].parse().map_err(|_| bad(&format!("'{}' is not an index", &rest[1..close])))?;
                 segs.push(Seg::Index(index));
                 rest = &rest[close + 1..];
                 if !rest.is_empty() && !rest.starts_with('[') {

@@ -101,7 +101,9 @@ impl Schema {
                 continue;
             }
             let package = current.split('/').next().unwrap_or("");
-            fields.push(parse_field(ty, field, package).with_context(|| format!("ros2msg schema of {name}, line {}", i + 1))?);
+            fields.push(
+                parse_field(ty, field, package).with_context(|| format!("ros2msg schema of {name}, line {}", i + 1))?,
+            );
         }
         types.insert(current, fields);
         types.retain(|k, _| !k.is_empty());
@@ -130,7 +132,9 @@ impl Schema {
                 }
                 Seg::Field(name) => {
                     ensure!(count == Count::One, "field path '{path}': a list needs an index before '.{name}'");
-                    let Type::Msg(t) = &ty else { bail!("field path '{path}': '{name}' is inside a non-message field") };
+                    let Type::Msg(t) = &ty else {
+                        bail!("field path '{path}': '{name}' is inside a non-message field")
+                    };
                     let defs = &self.types[t];
                     let f = defs.iter().find(|f| &f.name == name).with_context(|| {
                         let names: Vec<&str> = defs.iter().map(|f| f.name.as_str()).collect();
