@@ -213,7 +213,7 @@ pub fn import_bench(
         steps: 20,
         size,
         crop: None,
-        gap: 0.5,
+        gap: None,
         episodes_per_file: 100,
         jpeg_scaling: true,
         camera: "camera".into(),

@@ -118,6 +118,10 @@ fn lossless_ros2_bag_comes_back_bit_for_bit() {
             assert!(a.images == b.images, "{raw}: episode {} frames differ", b.id);
         }
     }
+    // PNG CompressedImage: lossless too.
+    let bag = logs.bag("png.mcap", "ros2", &["--png"]);
+    let eps = logs.import(&ros2_config(&bag, "/camera/image_raw/compressed"), "png").unwrap();
+    assert!(eps.iter().zip(&native).all(|(a, b)| a.images == b.images), "PNG frames differ");
     // mono8: every pixel grey.
     let bag = logs.bag("raw-mono.mcap", "ros2", &["--raw", "mono8"]);
     let eps = logs.import(&ros2_config(&bag, "/camera/image_raw"), "raw-mono").unwrap();
@@ -253,6 +257,65 @@ fn ticks_follow_the_period_and_gaps_split_episodes() {
         ),
         "{md}"
     );
+}
+
+/// pve's own episode files are a Foxglove recording too (foxglove.RawImage and pve's messages
+/// in protobuf): imported through the generic path, they give back the dataset they hold.
+#[test]
+fn pve_episode_files_import_as_a_foxglove_recording() {
+    let logs = Logs::new();
+    let native = Dataset::open(&logs.native).unwrap().read_all().unwrap();
+    let text = r#"
+name = "pendulum"
+period = 0.05
+size = 32
+image = { topic = "/camera/front" }
+action = { topic = "/action", fields = ["values[0]"] }
+reward = { topic = "/reward", field = "value" }
+targets = [
+  { name = "cos_theta", topic = "/state", field = "targets[0]" },
+  { name = "sin_theta", topic = "/state", field = "targets[1]" },
+  { name = "theta_dot", topic = "/state", field = "targets[2]" },
+]
+"#;
+    let mut cfg: ImportConfig = toml::from_str(text).unwrap();
+    cfg.files = vec![logs.native.clone()];
+    let eps = logs.import(&cfg, "self").unwrap();
+    assert_eq!(eps.len(), native.len());
+    for (a, b) in eps.iter().zip(&native) {
+        assert!(a.images == b.images && a.actions == b.actions && a.targets == b.targets && a.rewards == b.rewards);
+    }
+    // The action's bounds default to the range in the log.
+    let info = Dataset::open(&logs.tmp.path().join("self")).unwrap().info;
+    let (lo, hi) = info.import.unwrap().action_bounds;
+    let all: Vec<f64> = native.iter().flat_map(|e| e.actions.clone()).collect();
+    assert_eq!((lo, hi), (all.iter().cloned().fold(f64::MAX, f64::min), all.iter().cloned().fold(f64::MIN, f64::max)));
+}
+
+#[test]
+fn a_gap_in_the_log_ends_the_episode_and_files_never_join() {
+    let logs = Logs::new();
+    // 2 s missing after step 50. The default gap is two periods: the two ticks after the last
+    // frame still take it, the next 38 are dropped. Runs of 52 and 70 ticks give 2 + 3
+    // episodes, with tails of 12 and 10.
+    let bag = logs.bag("gap.mcap", "ros2", &["--gap-after", "50", "--gap-seconds", "2"]);
+    let out = logs.tmp.path().join("gap");
+    let r = import::import(&ros2_config(&bag, "/camera/image_raw/compressed"), &out).unwrap();
+    assert_eq!(r.episodes, 5, "{r:?}");
+    assert_eq!(r.dropped["tail shorter than steps"], 22);
+    assert_eq!(r.dropped["frame older than gap"], 38, "{r:?}");
+    let eps = Dataset::open(&out).unwrap().read_all().unwrap();
+    let native = Dataset::open(&logs.native).unwrap().read_all().unwrap();
+    // The third episode starts at the first step after the gap: step 50 + 20 of episode 0.
+    let flat: Vec<f64> = native.iter().flat_map(|e| e.targets.clone()).collect();
+    assert_eq!(eps[2].targets[..3], flat[50 * 3..51 * 3]);
+    // Two files: their ticks never join into one episode.
+    let a = logs.bag("a.mcap", "ros2", &[]);
+    let mut cfg = ros2_config(&a, "/camera/image_raw/compressed");
+    cfg.files = vec![a.clone(), a.clone()];
+    cfg.steps = 50;
+    let r = import::import(&cfg, &logs.tmp.path().join("two")).unwrap();
+    assert_eq!((r.episodes, r.dropped["tail shorter than steps"]), (4, 40));
 }
 
 #[test]

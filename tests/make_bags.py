@@ -9,8 +9,8 @@ checked against the known true state:
             (JPEG), plus JSON channels /cmd {"effort": [a]} and /joint_states
   foxglove-json   the same with foxglove.CompressedImage in JSON (base64 data)
 
-usage: make_bags.py DATASET OUT.mcap FORMAT [--raw ENCODING] [--quality Q] [--subsampling 444|422|420]
-                    [--chunk-size B] [--backwards]
+usage: make_bags.py DATASET OUT.mcap FORMAT [--raw ENCODING | --png] [--quality Q] [--subsampling 444|422|420]
+                    [--chunk-size B] [--gap-after STEP --gap-seconds S] [--backwards]
 """
 import argparse
 import base64
@@ -74,7 +74,13 @@ def jpeg(rgb, size, quality):
     return buf.getvalue()
 
 
-def write_ros2(steps, out, raw, quality, backwards, chunk_size):
+def png(rgb, size):
+    buf = io.BytesIO()
+    Image.frombytes("RGB", (size, size), rgb).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def write_ros2(steps, out, raw, quality, backwards, chunk_size, as_png):
     from mcap_ros2.writer import Writer
 
     with open(out, "wb") as f:
@@ -93,7 +99,8 @@ def write_ros2(steps, out, raw, quality, backwards, chunk_size):
                        "step": size * channels, "data": data}
                 w.write_message("/camera/image_raw", schemas["sensor_msgs/msg/Image"], msg, t, t)
             else:
-                msg = {"header": header, "format": "jpeg", "data": jpeg(rgb, size, quality)}
+                data = png(rgb, size) if as_png else jpeg(rgb, size, quality)
+                msg = {"header": header, "format": "png" if as_png else "jpeg", "data": data}
                 w.write_message("/camera/image_raw/compressed", schemas["sensor_msgs/msg/CompressedImage"], msg, t, t)
             joints = {"header": header, "name": ["hinge"], "position": qpos[:1], "velocity": qvel[:1], "effort": action}
             w.write_message("/joint_states", schemas["sensor_msgs/msg/JointState"], joints, t, t)
@@ -148,12 +155,18 @@ def main():
     ap.add_argument("--quality", type=int, default=95)
     ap.add_argument("--subsampling", choices=sorted(SUBSAMPLING), default="444", help="JPEG chroma subsampling")
     ap.add_argument("--chunk-size", type=int, default=1024 * 1024, help="MCAP chunk size, bytes (ros2)")
+    ap.add_argument("--png", action="store_true", help="CompressedImage frames as PNG instead of JPEG (ros2)")
+    ap.add_argument("--gap-after", type=int, help="shift every step from this one on by --gap-seconds")
+    ap.add_argument("--gap-seconds", type=float, default=2.0)
     ap.add_argument("--backwards", action="store_true", help="one step 0.1 s back in log time")
     a = ap.parse_args()
     OPTIONS["subsampling"] = a.subsampling
     steps = episodes(a.dataset)
+    if a.gap_after is not None:
+        shift = int(a.gap_seconds * 1e9)
+        steps = [(t + shift if i >= a.gap_after else t, *rest) for i, (t, *rest) in enumerate(steps)]
     if a.format == "ros2":
-        write_ros2(steps, a.out, a.raw, a.quality, a.backwards, a.chunk_size)
+        write_ros2(steps, a.out, a.raw, a.quality, a.backwards, a.chunk_size, a.png)
     else:
         write_foxglove(steps, a.out, a.quality, a.format == "foxglove-json")
     print(json.dumps({"steps": len(steps)}))

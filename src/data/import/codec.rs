@@ -183,3 +183,25 @@ fn json_get<'a>(root: &'a serde_json::Value, path: &FieldPath) -> Result<Value<'
         _ => bail!("field path '{path}' ends at a JSON object, list or null"),
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn unknown_encodings_and_schemas_are_named() {
+        let e = Codec::new("cbor", Some(("x", "cbor", b""))).err().unwrap().to_string();
+        assert!(e.contains("'cbor' is not supported"), "{e}");
+        let e = Codec::new("cdr", Some(("x", "omgidl", b""))).err().unwrap().to_string();
+        assert!(e.contains("'omgidl' schema"), "{e}");
+        let e = Codec::new("protobuf", None).err().unwrap().to_string();
+        assert!(e.contains("without a schema"), "{e}");
+        let e = Codec::new("protobuf", Some(("foxglove.Nope", "protobuf", b""))).err().unwrap().to_string();
+        assert!(e.contains("foxglove.Nope"), "{e}");
+        let json = Codec::new("json", None).unwrap();
+        let m = json.decode(br#"{"a": {"b": [1.5, 2]}, "s": "aGk="}"#).unwrap();
+        assert_eq!(m.num(&FieldPath::parse("a.b[1]").unwrap()).unwrap(), 2.0);
+        assert_eq!(&*m.bytes(&FieldPath::field("s")).unwrap(), b"hi");
+        assert!(m.num(&FieldPath::parse("a.c").unwrap()).unwrap_err().to_string().contains("no field 'c'"));
+    }
+}

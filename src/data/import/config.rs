@@ -32,9 +32,10 @@ pub struct ImportConfig {
     #[serde(default)]
     pub crop: Option<Crop>,
     /// A tick whose latest frame, action, target or reward is older than this (seconds) is
-    /// dropped, and ends the run of ticks (an episode never spans a gap in the log).
-    #[serde(default = "default_gap")]
-    pub gap: f64,
+    /// dropped, and ends the run of ticks (an episode never spans a gap in the log). Default:
+    /// two periods (a camera at half the control rate still fills every tick).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gap: Option<f64>,
     #[serde(default = "default_episodes_per_file")]
     pub episodes_per_file: u32,
     /// Decode JPEG frames at a reduced DCT scale (1/2, 1/4, 1/8) when the crop stays at least
@@ -107,9 +108,6 @@ fn default_steps() -> u32 {
 fn default_size() -> u32 {
     64
 }
-fn default_gap() -> f64 {
-    0.5
-}
 fn default_episodes_per_file() -> u32 {
     100
 }
@@ -147,7 +145,7 @@ impl ImportConfig {
         ensure!(is_name(&self.camera), "camera = '{}': expected letters, digits, '_' or '-'", self.camera);
         ensure!(!self.files.is_empty(), "files: no input files given");
         ensure!(self.period > 0.0 && self.period.is_finite(), "period = {}: expected seconds > 0", self.period);
-        ensure!(self.gap > 0.0 && self.gap.is_finite(), "gap = {}: expected seconds > 0", self.gap);
+        ensure!(self.gap_s() > 0.0 && self.gap_s().is_finite(), "gap = {}: expected seconds > 0", self.gap_s());
         ensure!((2..=100_000).contains(&self.steps), "steps = {}: expected 2 to 100000", self.steps);
         crate::data::sim::check_size(self.size as usize).context("size")?;
         ensure!(
@@ -178,6 +176,11 @@ impl ImportConfig {
             FieldPath::parse(&r.field).context("reward.field")?;
         }
         Ok(())
+    }
+
+    /// The gap in seconds (two periods unless set).
+    pub fn gap_s(&self) -> f64 {
+        self.gap.unwrap_or(2.0 * self.period)
     }
 
     /// The MCAP files to read, in order: directories expand to their `.mcap` files by name.

@@ -214,7 +214,7 @@ pub fn import(cfg: &ImportConfig, out: &Path) -> Result<ImportReport> {
     let size = cfg.size as usize;
     let frame_len = size * size * 3;
     let period_ns = (cfg.period * 1e9).round() as u64;
-    let gap_ns = (cfg.gap * 1e9).round() as u64;
+    let gap_ns = (cfg.gap_s() * 1e9).round() as u64;
     let n_targets = cfg.targets.len();
     let mut episodes: Vec<Episode> = Vec::new();
     let mut hashes = Vec::new();
