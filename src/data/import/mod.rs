@@ -186,36 +186,12 @@ pub fn import(cfg: &ImportConfig, out: &Path) -> Result<ImportReport> {
     cfg.validate()?;
     let start = Instant::now();
     let files = cfg.input_files()?;
+    let sources = sources(cfg)?;
     let mut report = ImportReport { files: files.len(), ..Default::default() };
-    let sources: Vec<Source> = std::iter::once(Source {
-        what: "action".into(),
-        topic: cfg.action.topic.clone(),
-        fields: cfg.action.fields.iter().map(|f| FieldPath::parse(f)).collect::<Result<_>>()?,
-        apply: None,
-    })
-    .chain(cfg.targets.iter().map(|t| Source {
-        what: format!("target {}", t.name),
-        topic: t.topic.clone(),
-        fields: vec![FieldPath::parse(&t.field).expect("validated")],
-        apply: t.apply,
-    }))
-    .chain(cfg.reward.iter().map(|r| Source {
-        what: "reward".into(),
-        topic: r.topic.clone(),
-        fields: vec![FieldPath::parse(&r.field).expect("validated")],
-        apply: None,
-    }))
-    .collect();
+    report.topics.entry(cfg.image.topic.clone()).or_default().roles.push("image".into());
     for s in &sources {
         report.topics.entry(s.topic.clone()).or_default().roles.push(s.what.clone());
     }
-    report.topics.entry(cfg.image.topic.clone()).or_default().roles.insert(0, "image".into());
-
-    let size = cfg.size as usize;
-    let frame_len = size * size * 3;
-    let period_ns = (cfg.period * 1e9).round() as u64;
-    let gap_ns = (cfg.gap_s() * 1e9).round() as u64;
-    let n_targets = cfg.targets.len();
     let mut episodes: Vec<Episode> = Vec::new();
     let mut hashes = Vec::new();
     for file in &files {
@@ -225,229 +201,10 @@ pub fn import(cfg: &ImportConfig, out: &Path) -> Result<ImportReport> {
             "bytes": buf.len(),
             "sha256": format!("{:x}", Sha256::digest(&buf)),
         }));
-        // Pass 1: frame times and scalar values.
-        let mut codecs = Codecs::default();
-        let mut frames: Vec<u64> = Vec::new();
-        let mut streams: Vec<Stream> = vec![Vec::new(); sources.len()];
-        let mut last_time: HashMap<String, u64> = HashMap::new();
-        let mut checked: HashMap<u16, ()> = HashMap::new();
-        let mut image_kind: Option<ImageKind> = None;
-        for_each_message(&buf, file, cfg.skip_corrupt, &mut report.skipped, |m| {
-            let topic = m.channel.topic.as_str();
-            let Some(t) = report.topics.get_mut(topic) else { return Ok(()) };
-            let at = || format!("{}: topic {topic} at log time {} ns", file.display(), m.log_time);
-            if let Some(&prev) = last_time.get(topic) {
-                ensure!(
-                    m.log_time >= prev,
-                    "{}: log time goes backwards, from {prev} ns to {} ns (expected messages in log-time order)",
-                    at(),
-                    m.log_time
-                );
-            }
-            last_time.insert(topic.to_string(), m.log_time);
-            if t.read == 0 {
-                t.first_ns = m.log_time;
-            }
-            t.read += 1;
-            t.last_ns = m.log_time;
-            t.schema = schema_name(&m.channel);
-            t.encoding = m.channel.message_encoding.clone();
-            let codec = codecs.get(&m.channel, file)?;
-            if checked.insert(m.channel.id, ()).is_none() {
-                let ctx = || format!("{}: topic {topic} (schema {})", file.display(), schema_name(&m.channel));
-                if topic == cfg.image.topic {
-                    ImageKind::of_schema(&schema_name(&m.channel)).with_context(ctx)?;
-                    ensure!(
-                        image_kind.is_none() || image_kind == ImageKind::of_schema(&schema_name(&m.channel)).ok(),
-                        "{}: the image topic changes schema between channels",
-                        ctx()
-                    );
-                }
-                for s in sources.iter().filter(|s| s.topic == topic) {
-                    for p in &s.fields {
-                        codec.check(p).with_context(|| format!("{} for the {}", ctx(), s.what))?;
-                    }
-                }
-            }
-            if topic == cfg.image.topic {
-                frames.push(m.log_time);
-                if image_kind.is_none() {
-                    image_kind = Some(ImageKind::of_schema(&schema_name(&m.channel))?);
-                }
-            }
-            if !sources.iter().any(|s| s.topic == topic) {
-                return Ok(());
-            }
-            let msg = codec.decode(&m.data).with_context(at)?;
-            for (s, stream) in sources.iter().zip(&mut streams).filter(|(s, _)| s.topic == topic) {
-                let mut values = Vec::with_capacity(s.fields.len());
-                for p in &s.fields {
-                    let v = msg.num(p).with_context(|| format!("{} ({})", at(), s.what))?;
-                    values.push(match s.apply {
-                        Some(Apply::Cos) => v.cos(),
-                        Some(Apply::Sin) => v.sin(),
-                        None => v,
-                    });
-                }
-                stream.push((m.log_time, values));
-            }
-            Ok(())
-        })?;
-        let missing: Vec<&str> = std::iter::once(cfg.image.topic.as_str())
-            .chain(sources.iter().map(|s| s.topic.as_str()))
-            .filter(|t| !last_time.contains_key(*t))
-            .collect();
-        if !missing.is_empty() {
-            let mut here = Vec::new();
-            let _ = for_each_message(&buf, file, true, &mut Vec::new(), |m| {
-                if !here.contains(&m.channel.topic) {
-                    here.push(m.channel.topic.clone());
-                }
-                Ok(())
-            });
-            here.sort();
-            bail!(
-                "{}: no messages on topic {} (its topics: {})",
-                file.display(),
-                missing.join(", "),
-                if here.is_empty() { "none".to_string() } else { here.join(", ") }
-            );
-        }
-
-        // Ticks over the file's log time, from its first frame.
-        let (t0, end) = (frames[0], *frames.last().expect("frames"));
-        let mut runs: Vec<Vec<Tick>> = vec![Vec::new()];
-        let mut frame_ptr = 0;
-        let mut ptrs = vec![0usize; sources.len()];
-        let mut k = 0u64;
-        loop {
-            let tick = t0 + k * period_ns;
-            if tick > end {
-                break;
-            }
-            k += 1;
-            report.ticks += 1;
-            let mut why: Option<String> = None;
-            let frame_t = latest(&frames, |t| *t, &mut frame_ptr, tick);
-            match frame_t {
-                None => why = Some("no frame yet".into()),
-                Some(t) if tick - t > gap_ns => why = Some("frame older than gap".into()),
-                _ => {}
-            }
-            let mut values = Vec::with_capacity(sources.len());
-            for (s, (stream, ptr)) in sources.iter().zip(streams.iter().zip(ptrs.iter_mut())) {
-                match latest(stream, |v| v.0, ptr, tick) {
-                    None => {
-                        why.get_or_insert_with(|| format!("no {} yet", s.what));
-                    }
-                    Some(t) if tick - t > gap_ns => {
-                        why.get_or_insert_with(|| format!("{} older than gap", s.what));
-                    }
-                    Some(_) => values.push(stream[*ptr].1.clone()),
-                }
-            }
-            if let Some(why) = why {
-                *report.dropped.entry(why).or_default() += 1;
-                if !runs.last().expect("a run").is_empty() {
-                    runs.push(Vec::new());
-                }
-                continue;
-            }
-            let mut it = values.into_iter();
-            let action = it.next().expect("action");
-            let targets: Vec<f64> = (0..n_targets).map(|_| it.next().expect("target")[0]).collect();
-            let reward = it.next().map_or(0.0, |r| r[0]);
-            let tick = Tick { time: tick, frame: frame_ptr, sources: ptrs.clone(), action, targets, reward };
-            runs.last_mut().expect("a run").push(tick);
-        }
-
-        // Runs to episodes of `steps` ticks; which frame goes where.
-        let steps = cfg.steps as usize;
-        let mut dest: Vec<Vec<(usize, usize)>> = vec![Vec::new(); frames.len()];
-        let mut used_messages: BTreeMap<&str, std::collections::BTreeSet<usize>> = BTreeMap::new();
-        for run in &runs {
-            let tail = run.len() % steps;
-            if tail > 0 {
-                *report.dropped.entry("tail shorter than steps".into()).or_default() += tail as u64;
-            }
-            for chunk in run.chunks_exact(steps) {
-                let e = episodes.len();
-                let mut ep = Episode {
-                    id: e as u32,
-                    steps,
-                    size,
-                    nq: 0,
-                    nv: 0,
-                    action_dim: cfg.action.fields.len(),
-                    n_targets,
-                    images: vec![0; steps * frame_len],
-                    time: Vec::with_capacity(steps),
-                    qpos: Vec::new(),
-                    qvel: Vec::new(),
-                    targets: Vec::with_capacity(steps * n_targets),
-                    actions: Vec::with_capacity(steps * cfg.action.fields.len()),
-                    rewards: Vec::with_capacity(steps),
-                };
-                for (t, tick) in chunk.iter().enumerate() {
-                    ep.time.push((tick.time - chunk[0].time) as f64 * 1e-9);
-                    ep.actions.extend_from_slice(&tick.action);
-                    ep.targets.extend_from_slice(&tick.targets);
-                    ep.rewards.push(tick.reward);
-                    dest[tick.frame].push((e, t));
-                    for (s, &i) in sources.iter().zip(&tick.sources) {
-                        used_messages.entry(s.topic.as_str()).or_default().insert(i);
-                    }
-                }
-                episodes.push(ep);
-            }
-        }
-        let used: usize = dest.iter().filter(|d| !d.is_empty()).count();
-        report.topics.get_mut(&cfg.image.topic).expect("image topic").used += used as u64;
-        for (topic, set) in used_messages {
-            report.topics.get_mut(topic).expect("source topic").used += set.len() as u64;
-        }
-
-        // Pass 2: decode the frames the episodes use, a batch at a time, in parallel.
-        let kind = image_kind.expect("image topic seen in pass 1");
-        let mut index = 0usize;
-        let mut batch: Vec<(usize, u64, Vec<u8>, u16)> = Vec::new();
-        let decode = |batch: &mut Vec<(usize, u64, Vec<u8>, u16)>, episodes: &mut Vec<Episode>| -> Result<()> {
-            let decoded: Vec<Result<Vec<u8>>> = batch
-                .par_iter()
-                .map(|(_, time, data, ch)| {
-                    let mut out = vec![0u8; frame_len];
-                    let codec = &codecs.0[ch];
-                    let msg = codec.decode(data)?;
-                    image::frame(kind, &msg, cfg.crop, size, cfg.jpeg_scaling, &mut out).with_context(|| {
-                        format!("{}: topic {} at log time {time} ns", file.display(), cfg.image.topic)
-                    })?;
-                    Ok(out)
-                })
-                .collect();
-            for ((i, _, _, _), px) in batch.iter().zip(decoded) {
-                let px = px?;
-                for &(e, t) in &dest[*i] {
-                    episodes[e].images[t * frame_len..(t + 1) * frame_len].copy_from_slice(&px);
-                }
-            }
-            batch.clear();
-            Ok(())
-        };
-        let mut ignored = Vec::new();
-        for_each_message(&buf, file, cfg.skip_corrupt, &mut ignored, |m| {
-            if m.channel.topic != cfg.image.topic {
-                return Ok(());
-            }
-            if !dest[index].is_empty() {
-                batch.push((index, m.log_time, m.data.to_vec(), m.channel.id));
-            }
-            index += 1;
-            if batch.len() >= 256 {
-                decode(&mut batch, &mut episodes)?;
-            }
-            Ok(())
-        })?;
-        decode(&mut batch, &mut episodes)?;
+        let scan = scan(&buf, file, cfg, &sources, &mut report)?;
+        let runs = ticks(&scan, cfg, &sources, &mut report);
+        let dest = cut_episodes(&runs, cfg, &sources, scan.frames.len(), &mut episodes, &mut report);
+        decode_frames(&buf, file, cfg, &scan, &dest, &mut episodes)?;
     }
     ensure!(
         !episodes.is_empty(),
@@ -461,6 +218,284 @@ pub fn import(cfg: &ImportConfig, out: &Path) -> Result<ImportReport> {
     write_dataset(cfg, out, &episodes, hashes, &report)?;
     report.seconds = start.elapsed().as_secs_f64();
     Ok(report)
+}
+
+/// The scalar sources the config names: the action, each target, the reward (in that order).
+fn sources(cfg: &ImportConfig) -> Result<Vec<Source>> {
+    let one = |what: String, topic: &str, field: &str, apply| -> Result<Source> {
+        Ok(Source { what, topic: topic.to_string(), fields: vec![FieldPath::parse(field)?], apply })
+    };
+    let mut out = vec![Source {
+        what: "action".into(),
+        topic: cfg.action.topic.clone(),
+        fields: cfg.action.fields.iter().map(|f| FieldPath::parse(f)).collect::<Result<_>>()?,
+        apply: None,
+    }];
+    for t in &cfg.targets {
+        out.push(one(format!("target {}", t.name), &t.topic, &t.field, t.apply)?);
+    }
+    if let Some(r) = &cfg.reward {
+        out.push(one("reward".into(), &r.topic, &r.field, None)?);
+    }
+    Ok(out)
+}
+
+/// What the first pass over a file finds.
+struct Scan {
+    codecs: Codecs,
+    image_kind: ImageKind,
+    /// Log times of the image topic's messages, in file order.
+    frames: Vec<u64>,
+    /// Per source, its values over the file.
+    streams: Vec<Stream>,
+}
+
+/// Pass 1: frame times and every source's values; checks each channel's schema and field
+/// paths on first sight, per-topic log-time order, and that every topic is there.
+fn scan(buf: &[u8], file: &Path, cfg: &ImportConfig, sources: &[Source], report: &mut ImportReport) -> Result<Scan> {
+    let mut codecs = Codecs::default();
+    let mut frames: Vec<u64> = Vec::new();
+    let mut streams: Vec<Stream> = vec![Vec::new(); sources.len()];
+    let mut last_time: HashMap<String, u64> = HashMap::new();
+    let mut checked: HashMap<u16, ()> = HashMap::new();
+    let mut image_kind: Option<ImageKind> = None;
+    for_each_message(buf, file, cfg.skip_corrupt, &mut report.skipped, |m| {
+        let topic = m.channel.topic.as_str();
+        let Some(t) = report.topics.get_mut(topic) else { return Ok(()) };
+        let at = || format!("{}: topic {topic} at log time {} ns", file.display(), m.log_time);
+        if let Some(&prev) = last_time.get(topic) {
+            ensure!(
+                m.log_time >= prev,
+                "{}: log time goes backwards, from {prev} ns to {} ns (expected messages in log-time order)",
+                at(),
+                m.log_time
+            );
+        }
+        last_time.insert(topic.to_string(), m.log_time);
+        if t.read == 0 {
+            t.first_ns = m.log_time;
+        }
+        t.read += 1;
+        t.last_ns = m.log_time;
+        t.schema = schema_name(&m.channel);
+        t.encoding = m.channel.message_encoding.clone();
+        let codec = codecs.get(&m.channel, file)?;
+        if checked.insert(m.channel.id, ()).is_none() {
+            let ctx = || format!("{}: topic {topic} (schema {})", file.display(), schema_name(&m.channel));
+            if topic == cfg.image.topic {
+                let kind = ImageKind::of_schema(&schema_name(&m.channel)).with_context(ctx)?;
+                ensure!(
+                    image_kind.is_none_or(|k| k == kind),
+                    "{}: the image topic changes type between channels",
+                    ctx()
+                );
+                image_kind = Some(kind);
+            }
+            for s in sources.iter().filter(|s| s.topic == topic) {
+                for p in &s.fields {
+                    codec.check(p).with_context(|| format!("{} for the {}", ctx(), s.what))?;
+                }
+            }
+        }
+        if topic == cfg.image.topic {
+            frames.push(m.log_time);
+        }
+        if !sources.iter().any(|s| s.topic == topic) {
+            return Ok(());
+        }
+        let msg = codec.decode(&m.data).with_context(at)?;
+        for (s, stream) in sources.iter().zip(&mut streams).filter(|(s, _)| s.topic == topic) {
+            let mut values = Vec::with_capacity(s.fields.len());
+            for p in &s.fields {
+                let v = msg.num(p).with_context(|| format!("{} ({})", at(), s.what))?;
+                values.push(match s.apply {
+                    Some(Apply::Cos) => v.cos(),
+                    Some(Apply::Sin) => v.sin(),
+                    None => v,
+                });
+            }
+            stream.push((m.log_time, values));
+        }
+        Ok(())
+    })?;
+    let missing: Vec<&str> = std::iter::once(cfg.image.topic.as_str())
+        .chain(sources.iter().map(|s| s.topic.as_str()))
+        .filter(|t| !last_time.contains_key(*t))
+        .collect();
+    if !missing.is_empty() {
+        let mut here = Vec::new();
+        let _ = for_each_message(buf, file, true, &mut Vec::new(), |m| {
+            if !here.contains(&m.channel.topic) {
+                here.push(m.channel.topic.clone());
+            }
+            Ok(())
+        });
+        here.sort();
+        bail!(
+            "{}: no messages on topic {} (its topics: {})",
+            file.display(),
+            missing.join(", "),
+            if here.is_empty() { "none".to_string() } else { here.join(", ") }
+        );
+    }
+    Ok(Scan { codecs, image_kind: image_kind.expect("the image topic was seen"), frames, streams })
+}
+
+/// Control ticks over the file's log time, from its first frame, as runs of kept ticks: a
+/// tick whose frame or source value is missing or older than the gap is dropped (counted by
+/// reason) and ends the run.
+fn ticks(scan: &Scan, cfg: &ImportConfig, sources: &[Source], report: &mut ImportReport) -> Vec<Vec<Tick>> {
+    let period_ns = (cfg.period * 1e9).round() as u64;
+    let gap_ns = (cfg.gap_s() * 1e9).round() as u64;
+    let (t0, end) = (scan.frames[0], *scan.frames.last().expect("frames"));
+    let mut runs: Vec<Vec<Tick>> = vec![Vec::new()];
+    let mut frame_ptr = 0;
+    let mut ptrs = vec![0usize; sources.len()];
+    for tick in (0..).map(|k| t0 + k * period_ns).take_while(|&t| t <= end) {
+        report.ticks += 1;
+        let mut why: Option<String> = None;
+        match latest(&scan.frames, |t| *t, &mut frame_ptr, tick) {
+            None => why = Some("no frame yet".into()),
+            Some(t) if tick - t > gap_ns => why = Some("frame older than gap".into()),
+            _ => {}
+        }
+        let mut values = Vec::with_capacity(sources.len());
+        for (s, (stream, ptr)) in sources.iter().zip(scan.streams.iter().zip(ptrs.iter_mut())) {
+            match latest(stream, |v| v.0, ptr, tick) {
+                None => {
+                    why.get_or_insert_with(|| format!("no {} yet", s.what));
+                }
+                Some(t) if tick - t > gap_ns => {
+                    why.get_or_insert_with(|| format!("{} older than gap", s.what));
+                }
+                Some(_) => values.push(stream[*ptr].1.clone()),
+            }
+        }
+        if let Some(why) = why {
+            *report.dropped.entry(why).or_default() += 1;
+            if !runs.last().expect("a run").is_empty() {
+                runs.push(Vec::new());
+            }
+            continue;
+        }
+        let mut it = values.into_iter();
+        let action = it.next().expect("the action comes first");
+        let targets: Vec<f64> = (0..cfg.targets.len()).map(|_| it.next().expect("a target")[0]).collect();
+        let reward = it.next().map_or(0.0, |r| r[0]);
+        let tick = Tick { time: tick, frame: frame_ptr, sources: ptrs.clone(), action, targets, reward };
+        runs.last_mut().expect("a run").push(tick);
+    }
+    runs
+}
+
+/// Cuts each run into episodes of `steps` ticks (appended to `episodes`, their frames still
+/// blank); returns, per frame of the file, the (episode, step) slots that show it.
+fn cut_episodes(
+    runs: &[Vec<Tick>],
+    cfg: &ImportConfig,
+    sources: &[Source],
+    n_frames: usize,
+    episodes: &mut Vec<Episode>,
+    report: &mut ImportReport,
+) -> Vec<Vec<(usize, usize)>> {
+    let (steps, size, n_targets, adim) =
+        (cfg.steps as usize, cfg.size as usize, cfg.targets.len(), cfg.action.fields.len());
+    let frame_len = size * size * 3;
+    let mut dest: Vec<Vec<(usize, usize)>> = vec![Vec::new(); n_frames];
+    let mut used: BTreeMap<&str, std::collections::BTreeSet<usize>> = BTreeMap::new();
+    for run in runs {
+        let tail = run.len() % steps;
+        if tail > 0 {
+            *report.dropped.entry("tail shorter than steps".into()).or_default() += tail as u64;
+        }
+        for chunk in run.chunks_exact(steps) {
+            let e = episodes.len();
+            let mut ep = Episode {
+                id: e as u32,
+                steps,
+                size,
+                nq: 0,
+                nv: 0,
+                action_dim: adim,
+                n_targets,
+                images: vec![0; steps * frame_len],
+                time: Vec::with_capacity(steps),
+                qpos: Vec::new(),
+                qvel: Vec::new(),
+                targets: Vec::with_capacity(steps * n_targets),
+                actions: Vec::with_capacity(steps * adim),
+                rewards: Vec::with_capacity(steps),
+            };
+            for (t, tick) in chunk.iter().enumerate() {
+                ep.time.push((tick.time - chunk[0].time) as f64 * 1e-9);
+                ep.actions.extend_from_slice(&tick.action);
+                ep.targets.extend_from_slice(&tick.targets);
+                ep.rewards.push(tick.reward);
+                dest[tick.frame].push((e, t));
+                for (s, &i) in sources.iter().zip(&tick.sources) {
+                    used.entry(s.topic.as_str()).or_default().insert(i);
+                }
+            }
+            episodes.push(ep);
+        }
+    }
+    let frames_used = dest.iter().filter(|d| !d.is_empty()).count();
+    report.topics.get_mut(&cfg.image.topic).expect("image topic").used += frames_used as u64;
+    for (topic, set) in used {
+        report.topics.get_mut(topic).expect("source topic").used += set.len() as u64;
+    }
+    dest
+}
+
+/// Pass 2: decodes the frames the episodes use, a batch at a time, in parallel, into their slots.
+fn decode_frames(
+    buf: &[u8],
+    file: &Path,
+    cfg: &ImportConfig,
+    scan: &Scan,
+    dest: &[Vec<(usize, usize)>],
+    episodes: &mut [Episode],
+) -> Result<()> {
+    let size = cfg.size as usize;
+    let frame_len = size * size * 3;
+    // (frame index, log time, message data, channel id)
+    type Pending = Vec<(usize, u64, Vec<u8>, u16)>;
+    let decode = |batch: &mut Pending, episodes: &mut [Episode]| -> Result<()> {
+        let decoded: Vec<Result<Vec<u8>>> = batch
+            .par_iter()
+            .map(|(_, time, data, ch)| {
+                let mut out = vec![0u8; frame_len];
+                let msg = scan.codecs.0[ch].decode(data)?;
+                image::frame(scan.image_kind, &msg, cfg.crop, size, cfg.jpeg_scaling, &mut out)
+                    .with_context(|| format!("{}: topic {} at log time {time} ns", file.display(), cfg.image.topic))?;
+                Ok(out)
+            })
+            .collect();
+        for ((i, _, _, _), px) in batch.iter().zip(decoded) {
+            let px = px?;
+            for &(e, t) in &dest[*i] {
+                episodes[e].images[t * frame_len..(t + 1) * frame_len].copy_from_slice(&px);
+            }
+        }
+        batch.clear();
+        Ok(())
+    };
+    let mut index = 0usize;
+    let mut batch: Pending = Vec::new();
+    for_each_message(buf, file, cfg.skip_corrupt, &mut Vec::new(), |m| {
+        if m.channel.topic != cfg.image.topic {
+            return Ok(());
+        }
+        if !dest[index].is_empty() {
+            batch.push((index, m.log_time, m.data.to_vec(), m.channel.id));
+        }
+        index += 1;
+        if batch.len() >= 256 {
+            decode(&mut batch, episodes)?;
+        }
+        Ok(())
+    })?;
+    decode(&mut batch, episodes)
 }
 
 fn write_dataset(
