@@ -195,7 +195,10 @@ pub fn import(cfg: &ImportConfig, out: &Path) -> Result<ImportReport> {
     let mut episodes: Vec<Episode> = Vec::new();
     let mut hashes = Vec::new();
     for file in &files {
-        let buf = std::fs::read(file).with_context(|| format!("cannot read {}", file.display()))?;
+        let handle = std::fs::File::open(file).with_context(|| format!("cannot open {}", file.display()))?;
+        // Safety: the map is read-only and lives for this iteration; a log changed by another
+        // process while it is imported is outside what an import can promise (as for a read).
+        let buf = unsafe { memmap2::Mmap::map(&handle) }.with_context(|| format!("cannot map {}", file.display()))?;
         hashes.push(serde_json::json!({
             "file": file.display().to_string(),
             "bytes": buf.len(),
