@@ -369,6 +369,13 @@ fn bad_logs_are_clear_errors() {
     std::fs::write(&bad, &broken).unwrap();
     let e = err(&ros2_config(&bad, "/camera/image_raw/compressed"));
     assert!(e.contains("corrupt.mcap") && e.contains("corrupt chunk at byte"), "{e}");
+    let mut c = ros2_config(&bad, "/camera/image_raw/compressed");
+    c.skip_corrupt = true;
+    let r = import::import(&c, &logs.tmp.path().join("skipped")).unwrap();
+    assert!(r.skipped.len() == 1 && r.skipped[0].contains("chunk at byte"), "{:?}", r.skipped);
+    assert!(r.episodes >= 1 && r.episodes < 6, "{} episodes", r.episodes);
+    let md = std::fs::read_to_string(logs.tmp.path().join("skipped/import.md")).unwrap();
+    assert!(md.contains("Skipped (skip_corrupt)"), "{md}");
 
     // The command line leaves nothing behind on failure.
     let out = logs.tmp.path().join("cli-out");
