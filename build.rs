@@ -10,7 +10,8 @@ use sha2::{Digest, Sha256};
 mod code_identity;
 
 /// The protobuf schemas, compiled into `pve.rs`, `foxglove.rs` and `descriptors.bin`.
-const PROTOS: [&str; 2] = ["schemas/pve/episode.proto", "schemas/foxglove/RawImage.proto"];
+const PROTOS: [&str; 3] =
+    ["schemas/pve/episode.proto", "schemas/foxglove/RawImage.proto", "schemas/foxglove/CompressedImage.proto"];
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let manifest = PathBuf::from(std::env::var("CARGO_MANIFEST_DIR")?);

@@ -40,6 +40,22 @@ enum Command {
         #[arg(long)]
         skip_corrupt: bool,
     },
+    /// Write a dataset as a ROS 2 bag (MCAP, cdr) or a Foxglove recording, for other tools.
+    Export {
+        /// A dataset directory (collected or imported).
+        #[arg(long)]
+        data: PathBuf,
+        /// The .mcap file to write.
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, value_enum, default_value = "ros2")]
+        format: pve::data::export::Format,
+        /// Frames as JPEG, PNG (CompressedImage) or raw rgb8 (Image / RawImage).
+        #[arg(long, value_enum, default_value = "jpeg")]
+        image: pve::data::export::ImageFormat,
+        #[arg(long, default_value_t = 90)]
+        jpeg_quality: i32,
+    },
     /// Train a position-velocity encoder on a collected dataset (no labels used).
     Train {
         /// A dataset directory written by `pve collect`.
@@ -361,6 +377,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             cfg.skip_corrupt |= skip_corrupt;
             cfg.validate().with_context(|| format!("invalid import config {}", config.display()))?;
             one_stage(&pve::stages::import::Import::new(cfg), out, &[], None, Resume::Never, None)
+        }
+        Command::Export { data, out, format, image, jpeg_quality } => {
+            anyhow::ensure!(!out.exists(), "{} exists: export writes a new file", out.display());
+            let r = pve::data::export::export(&data, &out, format, image, jpeg_quality)?;
+            println!("export: {} frames, {} messages -> {}", r.frames, r.messages, out.display());
+            Ok(())
         }
         Command::Train { data, out, config, seed, resume } => {
             let mut cfg: TrainConfig = read_toml(config.as_deref())?;

@@ -460,3 +460,68 @@ fn pipeline_imports_trains_and_probes() {
         String::from_utf8_lossy(&o.stderr)
     );
 }
+
+/// `pve export` writes what `pve import` and the stock Python readers read back: lossless
+/// frames bit for bit, targets, actions and rewards exactly.
+#[test]
+fn export_then_import_gives_the_dataset_back() {
+    let logs = Logs::new();
+    let native = Dataset::open(&logs.native).unwrap().read_all().unwrap();
+    let targets = |topic: &dyn Fn(&str) -> (String, String)| -> Vec<import::config::TargetSource> {
+        ["cos_theta", "sin_theta", "theta_dot"]
+            .iter()
+            .map(|n| {
+                let (topic, field) = topic(n);
+                import::config::TargetSource { name: n.to_string(), topic, field, apply: None }
+            })
+            .collect()
+    };
+    let ros2_targets = targets(&|n| (format!("/targets/{n}"), "data".to_string()));
+    let fox_targets = targets(&|n| ("/targets".to_string(), n.to_string()));
+    let cases = [
+        ("ros2", "png", "/camera/front/image_raw/compressed", "data[0]", &ros2_targets),
+        ("ros2", "raw", "/camera/front/image_raw", "data[0]", &ros2_targets),
+        ("foxglove", "png", "/camera/front", "values[0]", &fox_targets),
+        ("foxglove", "raw", "/camera/front", "values[0]", &fox_targets),
+    ];
+    for (format, image, topic, action, targets) in cases {
+        let bag = logs.tmp.path().join(format!("export-{format}-{image}.mcap"));
+        let o = Command::new(BIN)
+            .arg("export")
+            .arg("--data")
+            .arg(&logs.native)
+            .arg("--out")
+            .arg(&bag)
+            .args(["--format", format, "--image", image])
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let mut cfg = config(&[&bag], topic, ("/action", action), "/unused");
+        cfg.targets = targets.clone();
+        cfg.reward = Some(import::config::FieldSource {
+            topic: "/reward".into(),
+            field: if format == "ros2" { "data" } else { "value" }.into(),
+        });
+        let eps = logs.import(&cfg, &format!("back-{format}-{image}")).unwrap();
+        assert_eq!(eps.len(), native.len());
+        for (a, b) in eps.iter().zip(&native) {
+            assert!(a.images == b.images, "{format} {image}: frames of episode {}", b.id);
+            assert!(a.actions == b.actions && a.targets == b.targets && a.rewards == b.rewards, "{format} {image}");
+        }
+    }
+    // The ROS 2 bag through mcap-ros2-support's decoder: every message decodes.
+    let bag = logs.tmp.path().join("export-ros2-png.mcap");
+    let script = "import sys\nfrom mcap.reader import make_reader\nfrom mcap_ros2.decoder import DecoderFactory\n\
+        n = {}\nfor s, c, m, d in make_reader(open(sys.argv[1], 'rb'), decoder_factories=[DecoderFactory()]).iter_decoded_messages():\n    \
+        n[c.topic] = n.get(c.topic, 0) + 1\n    if c.topic == '/joint_states': q = list(d.position)\nprint(sorted(n.items()), len(q))";
+    let o = Command::new(common::python()).args(["-c", script]).arg(&bag).output().unwrap();
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        text.contains("('/camera/front/image_raw/compressed', 120)") && text.contains("('/joint_states', 120)"),
+        "{text}"
+    );
+    // An existing output is refused.
+    let o = Command::new(BIN).arg("export").arg("--data").arg(&logs.native).arg("--out").arg(&bag).output().unwrap();
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("exists"));
+}

@@ -3,6 +3,7 @@
 
 pub mod dataset;
 pub mod episode;
+pub mod export;
 pub mod import;
 pub mod inspect;
 pub mod mcap_file;
