@@ -7,7 +7,8 @@ use std::path::{Path, PathBuf};
 use pve::pipeline::code_identity::{self, Generated};
 use sha2::{Digest, Sha256};
 
-const PROTOS: &[&str] = &["schemas/pve/episode.proto", "schemas/foxglove/RawImage.proto"];
+const PROTOS: &[&str] =
+    &["schemas/pve/episode.proto", "schemas/foxglove/RawImage.proto", "schemas/foxglove/CompressedImage.proto"];
 const GENERATED: Generated = &[
     ("pve.rs", PROTOS),
     ("foxglove.rs", PROTOS),
