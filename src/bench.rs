@@ -263,19 +263,15 @@ pub fn import_bench(
 
 /// The bench's bag: smooth synthetic frames with a moving disc, JPEG quality 90.
 fn write_bench_bag(path: &Path, frames: usize, width: u32, height: u32) -> Result<(usize, Vec<u8>)> {
-    use std::collections::BTreeMap;
-    const HEADER: &str = "================================================================================\n\
-        MSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id\n\
-        ================================================================================\n\
-        MSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n";
-    let image_def = format!("std_msgs/Header header\nstring format\nuint8[] data\n{HEADER}");
+    use crate::data::export::{Cdr, jpeg, ros2_definition};
     let mut w = mcap::WriteOptions::new()
         .compression(Some(mcap::Compression::Zstd))
         .create(std::io::BufWriter::new(std::fs::File::create(path)?))?;
-    let image_schema = w.add_schema("sensor_msgs/msg/CompressedImage", "ros2msg", image_def.as_bytes())?;
-    let action_schema = w.add_schema("std_msgs/msg/Float64", "ros2msg", b"float64 data\n")?;
-    let image_ch = w.add_channel(image_schema, "/camera/image_raw/compressed", "cdr", &BTreeMap::new())?;
-    let action_ch = w.add_channel(action_schema, "/cmd", "cdr", &BTreeMap::new())?;
+    let mut schema = |name: &str| w.add_schema(name, "ros2msg", ros2_definition(name).as_bytes());
+    let (image_schema, action_schema) = (schema("sensor_msgs/msg/CompressedImage")?, schema("std_msgs/msg/Float64")?);
+    let none = std::collections::BTreeMap::new();
+    let image_ch = w.add_channel(image_schema, "/camera/image_raw/compressed", "cdr", &none)?;
+    let action_ch = w.add_channel(action_schema, "/cmd", "cdr", &none)?;
     // A cycle of distinct frames (encoding is not what is measured).
     let distinct = 64.min(frames);
     let jpegs: Vec<Vec<u8>> = (0..distinct)
@@ -292,46 +288,20 @@ fn write_bench_bag(path: &Path, frames: usize, width: u32, height: u32) -> Resul
                     px.push((90.0 + tex + disc * 0.3) as u8);
                 }
             }
-            let image = turbojpeg::Image {
-                pixels: &px[..],
-                width: width as usize,
-                pitch: width as usize * 3,
-                height: height as usize,
-                format: turbojpeg::PixelFormat::RGB,
-            };
-            turbojpeg::compress(image, 90, turbojpeg::Subsamp::Sub2x2)
-                .map(|b| b.to_vec())
-                .map_err(|e| anyhow::anyhow!("JPEG encoding: {e}"))
+            jpeg(&px, width as usize, height as usize, 90)
         })
         .collect::<Result<_>>()?;
     let mut total = 0;
     for i in 0..frames {
         let t = i as u64 * 50_000_000;
-        let (sec, nsec) = ((t / 1_000_000_000) as i32, (t % 1_000_000_000) as u32);
-        let mut m = vec![0u8, 1, 0, 0];
-        m.extend(sec.to_le_bytes());
-        m.extend(nsec.to_le_bytes());
-        for s in ["camera", "jpeg"] {
-            while (m.len() - 4) % 4 != 0 {
-                m.push(0);
-            }
-            m.extend((s.len() as u32 + 1).to_le_bytes());
-            m.extend(s.as_bytes());
-            m.push(0);
-        }
-        while (m.len() - 4) % 4 != 0 {
-            m.push(0);
-        }
-        let jpeg = &jpegs[i % distinct];
-        total += jpeg.len();
-        m.extend((jpeg.len() as u32).to_le_bytes());
-        m.extend(jpeg);
+        let data = &jpegs[i % distinct];
+        total += data.len();
         let header =
             |channel_id| mcap::records::MessageHeader { channel_id, sequence: i as u32, log_time: t, publish_time: t };
-        w.write_to_known_channel(&header(image_ch), &m)?;
-        let mut a = vec![0u8, 1, 0, 0];
-        a.extend(((i as f64 * 0.1).sin()).to_le_bytes());
-        w.write_to_known_channel(&header(action_ch), &a)?;
+        let mut m = Cdr::new();
+        m.header(t, "camera").string("jpeg").bytes(data);
+        w.write_to_known_channel(&header(image_ch), &m.0)?;
+        w.write_to_known_channel(&header(action_ch), &Cdr::new().f64((i as f64 * 0.1).sin()).0)?;
     }
     w.finish()?;
     Ok((total, jpegs[0].clone()))

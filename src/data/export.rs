@@ -46,7 +46,8 @@ const HEADER_DEFS: &str = "=====================================================
     MSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n";
 const SEP: &str = "================================================================================\n";
 
-fn ros2_definition(name: &str) -> String {
+/// The `ros2msg` schema text (with the types it uses) of the messages pve writes.
+pub(crate) fn ros2_definition(name: &str) -> String {
     match name {
         "sensor_msgs/msg/CompressedImage" => {
             format!("std_msgs/Header header\nstring format\nuint8[] data\n{HEADER_DEFS}")
@@ -69,51 +70,57 @@ fn ros2_definition(name: &str) -> String {
 
 /// A cdr (little-endian CDR) message being written: fields aligned to their size from the end
 /// of the 4-byte encapsulation header.
-struct Cdr(Vec<u8>);
+pub(crate) struct Cdr(pub Vec<u8>);
 
 impl Cdr {
-    fn new() -> Cdr {
+    pub(crate) fn new() -> Cdr {
         Cdr(vec![0, 1, 0, 0])
     }
-    fn align(&mut self, n: usize) {
+    pub(crate) fn align(&mut self, n: usize) {
         while !(self.0.len() - 4).is_multiple_of(n) {
             self.0.push(0);
         }
     }
-    fn u32(&mut self, v: u32) -> &mut Cdr {
+    pub(crate) fn u32(&mut self, v: u32) -> &mut Cdr {
         self.align(4);
         self.0.extend(v.to_le_bytes());
         self
     }
-    fn f64(&mut self, v: f64) -> &mut Cdr {
+    pub(crate) fn f64(&mut self, v: f64) -> &mut Cdr {
         self.align(8);
         self.0.extend(v.to_le_bytes());
         self
     }
-    fn string(&mut self, s: &str) -> &mut Cdr {
+    pub(crate) fn string(&mut self, s: &str) -> &mut Cdr {
         self.u32(s.len() as u32 + 1);
         self.0.extend(s.as_bytes());
         self.0.push(0);
         self
     }
-    fn bytes(&mut self, b: &[u8]) -> &mut Cdr {
+    pub(crate) fn bytes(&mut self, b: &[u8]) -> &mut Cdr {
         self.u32(b.len() as u32);
         self.0.extend(b);
         self
     }
-    fn f64s(&mut self, v: &[f64]) -> &mut Cdr {
+    pub(crate) fn f64s(&mut self, v: &[f64]) -> &mut Cdr {
         self.u32(v.len() as u32);
         for &x in v {
             self.f64(x);
         }
         self
     }
-    fn header(&mut self, t: u64, frame: &str) -> &mut Cdr {
+    pub(crate) fn header(&mut self, t: u64, frame: &str) -> &mut Cdr {
         self.align(4);
         self.0.extend(((t / 1_000_000_000) as i32).to_le_bytes());
         self.0.extend(((t % 1_000_000_000) as u32).to_le_bytes());
         self.string(frame)
     }
+}
+
+/// RGB pixels as a JPEG (4:2:0, as cameras write them).
+pub(crate) fn jpeg(px: &[u8], width: usize, height: usize, quality: i32) -> Result<Vec<u8>> {
+    let img = turbojpeg::Image { pixels: px, width, pitch: width * 3, height, format: turbojpeg::PixelFormat::RGB };
+    Ok(turbojpeg::compress(img, quality, turbojpeg::Subsamp::Sub2x2).context("JPEG encoding")?.to_vec())
 }
 
 fn encode_image(ep: &Episode, t: usize, image: ImageFormat, quality: i32) -> Result<Vec<u8>> {
