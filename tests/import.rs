@@ -525,3 +525,20 @@ fn export_then_import_gives_the_dataset_back() {
     let o = Command::new(BIN).arg("export").arg("--data").arg(&logs.native).arg("--out").arg(&bag).output().unwrap();
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("exists"));
 }
+
+/// The same config and logs give the same bytes, file for file.
+#[test]
+fn an_import_is_deterministic() {
+    let logs = Logs::new();
+    let bag = logs.bag("jpeg.mcap", "ros2", &[]);
+    let cfg = ros2_config(&bag, "/camera/image_raw/compressed");
+    let (a, b) = (logs.tmp.path().join("one"), logs.tmp.path().join("two"));
+    import::import(&cfg, &a).unwrap();
+    import::import(&cfg, &b).unwrap();
+    let mut names: Vec<_> = std::fs::read_dir(&a).unwrap().map(|e| e.unwrap().file_name()).collect();
+    names.sort();
+    assert!(names.len() >= 5, "{names:?}");
+    for n in names {
+        assert!(std::fs::read(a.join(&n)).unwrap() == std::fs::read(b.join(&n)).unwrap(), "{n:?} differs");
+    }
+}

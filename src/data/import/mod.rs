@@ -66,6 +66,8 @@ pub struct ImportReport {
     pub topics: BTreeMap<String, TopicReport>,
     /// Corrupt chunks skipped, and truncated file tails, with `skip_corrupt`.
     pub skipped: Vec<String>,
+    /// Wall time (not written: the report's bytes follow from the config and the logs).
+    #[serde(skip)]
     pub seconds: f64,
 }
 
