@@ -47,7 +47,8 @@ impl Codec {
         }
     }
 
-    /// The type name messages are checked against (for errors and reports).
+    /// Checks that `path` names a number, string or byte field of this channel's messages, by
+    /// the schema (JSON has none: its paths are checked in each message).
     pub fn check(&self, path: &FieldPath) -> Result<()> {
         match self {
             Codec::Cdr(s) => s.check(path),
