@@ -210,6 +210,7 @@ pub fn import_bench(
         name: "bench".into(),
         files: vec![bag.clone()],
         period: 0.05,
+        time: import::TimeSource::Log,
         steps: 20,
         size,
         crop: None,

@@ -253,7 +253,7 @@ fn ticks_follow_the_period_and_gaps_split_episodes() {
     let md = std::fs::read_to_string(logs.tmp.path().join("long/import.md")).unwrap();
     assert!(
         md.contains(
-            "| /camera/image_raw/compressed | image | sensor_msgs/msg/CompressedImage | cdr | 120 | 100 | 20 |"
+            "| /camera/image_raw/compressed | image | sensor_msgs/msg/CompressedImage | cdr | log time | 120 | 100 | 20 |"
         ),
         "{md}"
     );
@@ -541,4 +541,29 @@ fn an_import_is_deterministic() {
     for n in names {
         assert!(std::fs::read(a.join(&n)).unwrap() == std::fs::read(b.join(&n)).unwrap(), "{n:?} differs");
     }
+}
+
+/// Images logged 70 ms after they were taken (more than a period): by log time each frame
+/// pairs with the next step's action; by header stamp (`time = "header"`) every step is the
+/// native one again. Twist has no header, so the action keeps its log time (the report says so).
+#[test]
+fn header_stamps_undo_camera_latency() {
+    let logs = Logs::new();
+    let native = Dataset::open(&logs.native).unwrap().read_all().unwrap();
+    let bag = logs.bag("late.mcap", "ros2", &["--raw", "rgb8", "--camera-latency", "0.07"]);
+    let mut cfg = ros2_config(&bag, "/camera/image_raw");
+    cfg.time = import::TimeSource::Header;
+    let out = logs.tmp.path().join("header");
+    let r = import::import(&cfg, &out).unwrap();
+    assert_eq!(r.topics["/camera/image_raw"].time, "header stamp");
+    assert_eq!(r.topics["/cmd_vel"].time, "log time");
+    let eps = Dataset::open(&out).unwrap().read_all().unwrap();
+    assert_same_states(&eps, &native);
+    assert!(eps.iter().zip(&native).all(|(a, b)| a.images == b.images));
+    // By log time: the frame of step k meets the action of step k + 1.
+    cfg.time = import::TimeSource::Log;
+    let eps = logs.import(&cfg, "log").unwrap();
+    let flat = |e: &[Episode], f: fn(&Episode) -> &[f64]| e.iter().flat_map(|x| f(x).to_vec()).collect::<Vec<f64>>();
+    let (a, b) = (flat(&eps, |e| &e.actions), flat(&native, |e| &e.actions));
+    assert_eq!(a[..50], b[1..51]);
 }

@@ -10,7 +10,7 @@ checked against the known true state:
   foxglove-json   the same with foxglove.CompressedImage in JSON (base64 data)
 
 usage: make_bags.py DATASET OUT.mcap FORMAT [--raw ENCODING | --png] [--quality Q] [--subsampling 444|422|420]
-                    [--chunk-size B] [--gap-after STEP --gap-seconds S] [--backwards]
+                    [--chunk-size B] [--gap-after STEP --gap-seconds S] [--camera-latency S] [--backwards]
 """
 import argparse
 import base64
@@ -80,7 +80,7 @@ def png(rgb, size):
     return buf.getvalue()
 
 
-def write_ros2(steps, out, raw, quality, backwards, chunk_size, as_png):
+def write_ros2(steps, out, raw, quality, backwards, chunk_size, as_png, latency):
     from mcap_ros2.writer import Writer
 
     with open(out, "wb") as f:
@@ -97,11 +97,12 @@ def write_ros2(steps, out, raw, quality, backwards, chunk_size, as_png):
                 channels = 1 if raw == "mono8" else 3
                 msg = {"header": header, "height": size, "width": size, "encoding": raw, "is_bigendian": 0,
                        "step": size * channels, "data": data}
-                w.write_message("/camera/image_raw", schemas["sensor_msgs/msg/Image"], msg, t, t)
+                w.write_message("/camera/image_raw", schemas["sensor_msgs/msg/Image"], msg, t + latency, t + latency)
             else:
                 data = png(rgb, size) if as_png else jpeg(rgb, size, quality)
                 msg = {"header": header, "format": "png" if as_png else "jpeg", "data": data}
-                w.write_message("/camera/image_raw/compressed", schemas["sensor_msgs/msg/CompressedImage"], msg, t, t)
+                topic, schema = "/camera/image_raw/compressed", schemas["sensor_msgs/msg/CompressedImage"]
+                w.write_message(topic, schema, msg, t + latency, t + latency)
             joints = {"header": header, "name": ["hinge"], "position": qpos[:1], "velocity": qvel[:1], "effort": action}
             w.write_message("/joint_states", schemas["sensor_msgs/msg/JointState"], joints, t, t)
             twist = {"linear": {"x": action[0], "y": 0.0, "z": 0.0}, "angular": {"x": 0.0, "y": 0.0, "z": 0.0}}
@@ -158,6 +159,8 @@ def main():
     ap.add_argument("--png", action="store_true", help="CompressedImage frames as PNG instead of JPEG (ros2)")
     ap.add_argument("--gap-after", type=int, help="shift every step from this one on by --gap-seconds")
     ap.add_argument("--gap-seconds", type=float, default=2.0)
+    ap.add_argument("--camera-latency", type=float, default=0.0,
+                    help="s by which images are logged after their header stamp (ros2)")
     ap.add_argument("--backwards", action="store_true", help="one step 0.1 s back in log time")
     a = ap.parse_args()
     OPTIONS["subsampling"] = a.subsampling
@@ -166,7 +169,7 @@ def main():
         shift = int(a.gap_seconds * 1e9)
         steps = [(t + shift if i >= a.gap_after else t, *rest) for i, (t, *rest) in enumerate(steps)]
     if a.format == "ros2":
-        write_ros2(steps, a.out, a.raw, a.quality, a.backwards, a.chunk_size, a.png)
+        write_ros2(steps, a.out, a.raw, a.quality, a.backwards, a.chunk_size, a.png, int(a.camera_latency * 1e9))
     else:
         write_foxglove(steps, a.out, a.quality, a.format == "foxglove-json")
     print(json.dumps({"steps": len(steps)}))

@@ -22,6 +22,11 @@ pub struct ImportConfig {
     /// Seconds between control steps: ticks at this period over each file's log time, from its
     /// first frame.
     pub period: f64,
+    /// Which clock aligns the topics: `log` (each message's log time, when the recorder got it)
+    /// or `header` (the stamp in the message, `header.stamp` or Foxglove's `timestamp`, when
+    /// the sensor took it; log time for messages without one, as the report shows per topic).
+    #[serde(default)]
+    pub time: TimeSource,
     /// Steps per episode: each unbroken run of ticks is cut into episodes of this length.
     #[serde(default = "default_steps")]
     pub steps: u32,
@@ -57,6 +62,14 @@ pub struct ImportConfig {
     pub targets: Vec<TargetSource>,
     #[serde(default)]
     pub reward: Option<FieldSource>,
+}
+
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TimeSource {
+    #[default]
+    Log,
+    Header,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

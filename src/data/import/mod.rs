@@ -29,7 +29,7 @@ use crate::data::episode::Episode;
 use crate::data::mcap_file::{self, FileInfo};
 use crate::data::task::TaskInfo;
 pub use codec::Codec;
-pub use config::{Apply, ImportConfig};
+pub use config::{Apply, ImportConfig, TimeSource};
 use image::ImageKind;
 use path::FieldPath;
 
@@ -37,6 +37,8 @@ use path::FieldPath;
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct TopicReport {
     pub roles: Vec<String>,
+    /// The clock its messages were aligned by: "log time" or "header stamp".
+    pub time: String,
     pub schema: String,
     pub encoding: String,
     pub read: u64,
@@ -245,6 +247,27 @@ fn sources(cfg: &ImportConfig) -> Result<Vec<Source>> {
     Ok(out)
 }
 
+/// Where messages carry the time their data was taken: ROS 2's `header.stamp`, Foxglove's
+/// `timestamp` (protobuf, then JSON field names).
+const STAMPS: [(&str, &str); 3] = [
+    ("header.stamp.sec", "header.stamp.nanosec"),
+    ("timestamp.seconds", "timestamp.nanos"),
+    ("timestamp.sec", "timestamp.nsec"),
+];
+
+/// A message's stamp in nanoseconds, if its type has one of [`STAMPS`].
+fn stamp(codec: &Codec, msg: &codec::Decoded, stamps: &[(FieldPath, FieldPath)]) -> Result<Option<u64>> {
+    for (s, n) in stamps {
+        if codec.check(s).is_err() || codec.check(n).is_err() {
+            continue;
+        }
+        let (Ok(sec), Ok(nsec)) = (msg.num(s), msg.num(n)) else { continue };
+        ensure!(sec >= 0.0 && nsec >= 0.0, "negative header stamp {sec} s {nsec} ns");
+        return Ok(Some(sec as u64 * 1_000_000_000 + nsec as u64));
+    }
+    Ok(None)
+}
+
 /// What the first pass over a file finds.
 struct Scan {
     codecs: Codecs,
@@ -264,27 +287,41 @@ fn scan(buf: &[u8], file: &Path, cfg: &ImportConfig, sources: &[Source], report:
     let mut last_time: HashMap<String, u64> = HashMap::new();
     let mut checked: HashMap<u16, ()> = HashMap::new();
     let mut image_kind: Option<ImageKind> = None;
+    let stamps: Vec<(FieldPath, FieldPath)> = STAMPS
+        .iter()
+        .map(|(s, n)| (FieldPath::parse(s).expect("valid"), FieldPath::parse(n).expect("valid")))
+        .collect();
     for_each_message(buf, file, cfg.skip_corrupt, &mut report.skipped, |m| {
         let topic = m.channel.topic.as_str();
         let Some(t) = report.topics.get_mut(topic) else { return Ok(()) };
         let at = || format!("{}: topic {topic} at log time {} ns", file.display(), m.log_time);
+        let codec = codecs.get(&m.channel, file)?;
+        let is_source = sources.iter().any(|s| s.topic == topic);
+        let msg = match (is_source, cfg.time) {
+            (true, _) | (false, TimeSource::Header) => Some(codec.decode(&m.data).with_context(at)?),
+            _ => None,
+        };
+        let stamp = match (&msg, cfg.time) {
+            (Some(msg), TimeSource::Header) => stamp(codec, msg, &stamps).with_context(at)?,
+            _ => None,
+        };
+        let (time, clock) = stamp.map_or((m.log_time, "log time"), |s| (s, "header stamp"));
         if let Some(&prev) = last_time.get(topic) {
             ensure!(
-                m.log_time >= prev,
-                "{}: log time goes backwards, from {prev} ns to {} ns (expected messages in log-time order)",
-                at(),
-                m.log_time
+                time >= prev,
+                "{}: {clock} goes backwards, from {prev} ns to {time} ns (expected messages in time order)",
+                at()
             );
         }
-        last_time.insert(topic.to_string(), m.log_time);
+        last_time.insert(topic.to_string(), time);
         if t.read == 0 {
-            t.first_ns = m.log_time;
+            t.first_ns = time;
+            t.time = clock.into();
         }
         t.read += 1;
-        t.last_ns = m.log_time;
+        t.last_ns = time;
         t.schema = schema_name(&m.channel);
         t.encoding = m.channel.message_encoding.clone();
-        let codec = codecs.get(&m.channel, file)?;
         if checked.insert(m.channel.id, ()).is_none() {
             let ctx = || format!("{}: topic {topic} (schema {})", file.display(), schema_name(&m.channel));
             if topic == cfg.image.topic {
@@ -303,12 +340,9 @@ fn scan(buf: &[u8], file: &Path, cfg: &ImportConfig, sources: &[Source], report:
             }
         }
         if topic == cfg.image.topic {
-            frames.push(m.log_time);
+            frames.push(time);
         }
-        if !sources.iter().any(|s| s.topic == topic) {
-            return Ok(());
-        }
-        let msg = codec.decode(&m.data).with_context(at)?;
+        let Some(msg) = msg.filter(|_| is_source) else { return Ok(()) };
         for (s, stream) in sources.iter().zip(&mut streams).filter(|(s, _)| s.topic == topic) {
             let mut values = Vec::with_capacity(s.fields.len());
             for p in &s.fields {
@@ -319,7 +353,7 @@ fn scan(buf: &[u8], file: &Path, cfg: &ImportConfig, sources: &[Source], report:
                     None => v,
                 });
             }
-            stream.push((m.log_time, values));
+            stream.push((time, values));
         }
         Ok(())
     })?;
@@ -604,15 +638,17 @@ pub fn markdown(cfg: &ImportConfig, r: &ImportReport) -> String {
         cfg.period,
         r.dropped.values().sum::<u64>()
     );
-    let _ = writeln!(s, "| topic | role | schema | encoding | messages | used | unused | rate (Hz) | span (s) |");
-    let _ = writeln!(s, "| --- | --- | --- | --- | --- | --- | --- | --- | --- |");
+    let _ =
+        writeln!(s, "| topic | role | schema | encoding | clock | messages | used | unused | rate (Hz) | span (s) |");
+    let _ = writeln!(s, "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |");
     for (topic, t) in &r.topics {
         let _ = writeln!(
             s,
-            "| {topic} | {} | {} | {} | {} | {} | {} | {:.1} | {:.2} |",
+            "| {topic} | {} | {} | {} | {} | {} | {} | {} | {:.1} | {:.2} |",
             t.roles.join(", "),
             t.schema,
             t.encoding,
+            t.time,
             t.read,
             t.used,
             t.read - t.used,
