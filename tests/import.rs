@@ -67,7 +67,7 @@ topic = "{image}"
 [action]
 topic = "{}"
 fields = ["{}"]
-bounds = [-2.0, 2.0]
+bounds = [-1.0, 1.0]
 [[targets]]
 name = "cos_theta"
 topic = "{joints}"
