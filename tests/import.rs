@@ -309,6 +309,15 @@ fn a_gap_in_the_log_ends_the_episode_and_files_never_join() {
     // The third episode starts at the first step after the gap: step 50 + 20 of episode 0.
     let flat: Vec<f64> = native.iter().flat_map(|e| e.targets.clone()).collect();
     assert_eq!(eps[2].targets[..3], flat[50 * 3..51 * 3]);
+    // A directory (a rosbag2 bag: metadata.yaml beside the .mcap files) is its .mcap files in
+    // name order.
+    let bag_dir = logs.tmp.path().join("rosbag2_dir");
+    std::fs::create_dir(&bag_dir).unwrap();
+    std::fs::copy(logs.bag("a0.mcap", "ros2", &[]), bag_dir.join("bag_0.mcap")).unwrap();
+    std::fs::write(bag_dir.join("metadata.yaml"), "rosbag2_bagfile_information: {}\n").unwrap();
+    let r =
+        import::import(&ros2_config(&bag_dir, "/camera/image_raw/compressed"), &logs.tmp.path().join("dir")).unwrap();
+    assert_eq!((r.files, r.episodes), (1, 6));
     // Two files: their ticks never join into one episode.
     let a = logs.bag("a.mcap", "ros2", &[]);
     let mut cfg = ros2_config(&a, "/camera/image_raw/compressed");
