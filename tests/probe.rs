@@ -156,3 +156,28 @@ fn regressor_gradients_match_candle_autograd() {
         assert!(close(&grads.biases[l], store.get(b).unwrap()), "layer {l} bias gradient");
     }
 }
+
+/// `steps` counts Adam steps: whole epochs' worth is the same fit as `epochs`; fewer steps stop
+/// mid-epoch, and 200 steps learn much less than 200 epochs.
+#[test]
+fn probe_steps_count_adam_steps() {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+    let (n, d) = (640, 2);
+    let x: Vec<f64> = (0..n * d).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let y: Vec<f64> = x.chunks(d).map(|r| (3.0 * r[0]).sin() * r[1]).collect();
+    let cfg = ProbeConfig { batch_size: 64, hidden: 32, ..Default::default() };
+    let fit = |c: ProbeConfig| probe::regress(&c, &x, &y, &x, d, 1).unwrap();
+    // 10 mini-batches an epoch.
+    assert_eq!(fit(ProbeConfig { epochs: 3, ..cfg.clone() }), fit(ProbeConfig { steps: Some(30), ..cfg.clone() }));
+    assert_ne!(
+        fit(ProbeConfig { steps: Some(25), ..cfg.clone() }),
+        fit(ProbeConfig { steps: Some(30), ..cfg.clone() })
+    );
+    let err = |p: Vec<f64>| probe::mse(&p, &y, 1)[0];
+    let (few, many) = (
+        err(fit(ProbeConfig { steps: Some(20), ..cfg.clone() })),
+        err(fit(ProbeConfig { epochs: 100, ..cfg.clone() })),
+    );
+    assert!(many < few / 2.0, "100 epochs {many} vs 20 steps {few}");
+    assert!(ProbeConfig { steps: Some(0), ..cfg }.validate().is_err());
+}

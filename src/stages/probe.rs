@@ -4,9 +4,10 @@
 //!
 //! The regressor is the paper's: fully connected, 3 hidden layers of 256 ReLU units, Adam,
 //! MSE on targets normalised with training-split statistics, trained on the training split
-//! and tested on the separately collected test split. The paper trains "for 200 steps"; we
-//! read that as 200 epochs (passes over the training split) in mini-batches (`epochs`,
-//! `batch_size` are configurable, and recorded).
+//! and tested on the separately collected test split. The paper trains "for 200 steps": by
+//! default read as 200 epochs (passes over the training split) in mini-batches; `steps`
+//! reads it literally, as that many Adam steps. `epochs`, `steps` and `batch_size` are
+//! recorded with the metrics.
 
 use std::collections::BTreeMap;
 use std::fmt::Write;
@@ -32,6 +33,9 @@ pub struct ProbeConfig {
     pub hidden: usize,
     pub layers: usize,
     pub epochs: usize,
+    /// Train for this many Adam steps (mini-batches) instead of `epochs` passes.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub steps: Option<usize>,
     pub batch_size: usize,
     pub learning_rate: f64,
     /// k of KNN-MSE.
@@ -44,13 +48,23 @@ impl ProbeConfig {
         ensure!(self.epochs >= 1 && self.batch_size >= 1, "probe.epochs and probe.batch_size must be at least 1");
         ensure!(self.learning_rate > 0.0 && self.learning_rate.is_finite(), "probe.learning_rate must be positive");
         ensure!(self.knn_k >= 1, "probe.knn_k must be at least 1");
+        ensure!(self.steps != Some(0), "probe.steps must be at least 1 (or left out: train for probe.epochs)");
         Ok(())
     }
 }
 
 impl Default for ProbeConfig {
     fn default() -> Self {
-        ProbeConfig { seed: 0, hidden: 256, layers: 3, epochs: 200, batch_size: 256, learning_rate: 1e-3, knn_k: 5 }
+        ProbeConfig {
+            seed: 0,
+            hidden: 256,
+            layers: 3,
+            epochs: 200,
+            steps: None,
+            batch_size: 256,
+            learning_rate: 1e-3,
+            knn_k: 5,
+        }
     }
 }
 
@@ -86,11 +100,20 @@ pub fn regress(
     let mut order: Vec<usize> = (0..n).collect();
     let bs = cfg.batch_size.min(n).max(1);
     let (mut xb, mut yb) = (Vec::with_capacity(bs * d_in), Vec::with_capacity(bs * d_out));
-    for epoch in 0..cfg.epochs {
+    // `steps` set: epochs until that many mini-batches, the last one cut short.
+    let (epochs, mut steps_left) = match cfg.steps {
+        Some(s) => (s.div_ceil(n.div_ceil(bs)), s),
+        None => (cfg.epochs, usize::MAX),
+    };
+    for epoch in 0..epochs {
         for i in (1..n).rev() {
             order.swap(i, rng.random_range(0..=i));
         }
         for chunk in order.chunks(bs) {
+            if steps_left == 0 {
+                break;
+            }
+            steps_left -= 1;
             xb.clear();
             yb.clear();
             for &r in chunk {
@@ -330,8 +353,11 @@ fn report(task: &TaskInfo, camera: &str, targets: &[String], results: &[ProbeRes
     let _ = writeln!(s, "# Probe: {task} ({camera})\n");
     let _ = writeln!(
         s,
-        "Test MSE of an MLP ({} x {} ReLU, Adam, {} epochs, batch {}) from the state [s_p; s_v] to each normalised target, trained on the training split, tested on the test split; GTC = max |Pearson r| with any state dimension.\n",
-        cfg.layers, cfg.hidden, cfg.epochs, cfg.batch_size
+        "Test MSE of an MLP ({} x {} ReLU, Adam, {}, batch {}) from the state [s_p; s_v] to each normalised target, trained on the training split, tested on the test split; GTC = max |Pearson r| with any state dimension.\n",
+        cfg.layers,
+        cfg.hidden,
+        cfg.steps.map_or(format!("{} epochs", cfg.epochs), |s| format!("{s} steps")),
+        cfg.batch_size
     );
     let _ =
         writeln!(s, "| target | trained MSE | random MSE | true-state MSE | paper MSE | trained GTC | random GTC |");
