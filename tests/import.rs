@@ -389,10 +389,9 @@ fn bad_logs_are_clear_errors() {
     // The command line leaves nothing behind on failure.
     let out = logs.tmp.path().join("cli-out");
     let cfg_file = logs.tmp.path().join("source.toml");
-    let mut text =
+    let text =
         toml::to_string(&ImportConfig { image: import::config::ImageSource { topic: "/nope".into() }, ..good.clone() })
             .unwrap();
-    text = text.replace("[image]", "[image]");
     std::fs::write(&cfg_file, text).unwrap();
     let o = Command::new(BIN).args(["import", "--config"]).arg(&cfg_file).arg("--out").arg(&out).output().unwrap();
     assert!(!o.status.success());
