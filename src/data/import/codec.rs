@@ -149,7 +149,16 @@ fn protobuf_get<'a>(m: &'a DynamicMessage, path: &FieldPath) -> Result<Value<'a>
         value = Some(next.with_context(|| format!("field path '{path}': no such field"))?);
     }
     use prost_reflect::Value as P;
-    Ok(match value.as_deref().with_context(|| format!("field path '{path}' is empty"))? {
+    let value = value.with_context(|| format!("field path '{path}' is empty"))?;
+    // Strings and bytes borrowed from the message where they were set (image data: no copy).
+    if let Cow::Borrowed(v) = value {
+        match v {
+            P::String(s) => return Ok(Value::Text(Cow::Borrowed(s))),
+            P::Bytes(b) => return Ok(Value::Bytes(Cow::Borrowed(b))),
+            _ => {}
+        }
+    }
+    Ok(match value.as_ref() {
         P::Bool(b) => Value::Num(*b as u8 as f64),
         P::I32(v) | P::EnumNumber(v) => Value::Num(*v as f64),
         P::I64(v) => Value::Num(*v as f64),

@@ -4,6 +4,8 @@
 //! at least `size` pixels wide and high (unless `jpeg_scaling` is off), so a 640 x 480 frame
 //! for 64 px training never goes through a full-size inverse DCT.
 
+use std::borrow::Cow;
+
 use anyhow::{Context, Result, bail, ensure};
 
 use super::codec::Decoded;
@@ -77,8 +79,9 @@ fn crop_in(crop: Option<Crop>, w: u32, h: u32) -> Result<Crop> {
     Ok(c)
 }
 
-/// Raw pixels (`rgb8`, `bgr8`, `rgba8`, `bgra8`, `mono8`) as tightly packed RGB.
-fn raw_to_rgb(data: &[u8], w: usize, h: usize, step: usize, encoding: &str) -> Result<Vec<u8>> {
+/// Raw pixels (`rgb8`, `bgr8`, `rgba8`, `bgra8`, `mono8`) as tightly packed RGB (tightly
+/// packed `rgb8` as it is, without a copy).
+fn raw_to_rgb<'a>(data: &'a [u8], w: usize, h: usize, step: usize, encoding: &str) -> Result<Cow<'a, [u8]>> {
     let channels = match encoding {
         "rgb8" | "bgr8" => 3,
         "rgba8" | "bgra8" => 4,
@@ -88,6 +91,9 @@ fn raw_to_rgb(data: &[u8], w: usize, h: usize, step: usize, encoding: &str) -> R
     ensure!(w > 0 && h > 0, "image of {w} x {h} pixels");
     ensure!(step >= w * channels, "step {step} is less than width {w} x {channels} bytes");
     ensure!(data.len() >= step * (h - 1) + w * channels, "{encoding} image of {w} x {h}: {} bytes of data", data.len());
+    if encoding == "rgb8" && step == w * 3 {
+        return Ok(Cow::Borrowed(&data[..w * h * 3]));
+    }
     let mut rgb = Vec::with_capacity(w * h * 3);
     for y in 0..h {
         let row = &data[y * step..y * step + w * channels];
@@ -99,7 +105,7 @@ fn raw_to_rgb(data: &[u8], w: usize, h: usize, step: usize, encoding: &str) -> R
             _ => rgb.extend(row.iter().flat_map(|&v| [v, v, v])),
         }
     }
-    Ok(rgb)
+    Ok(Cow::Owned(rgb))
 }
 
 /// JPEG or PNG, told apart by their signatures (the `format` strings in the wild vary).
@@ -250,8 +256,8 @@ mod tests {
     #[test]
     fn raw_encodings() {
         let px = [1u8, 2, 3, 4];
-        assert_eq!(raw_to_rgb(&px, 1, 1, 4, "bgra8").unwrap(), [3, 2, 1]);
-        assert_eq!(raw_to_rgb(&px[..1], 1, 1, 1, "mono8").unwrap(), [1, 1, 1]);
+        assert_eq!(&*raw_to_rgb(&px, 1, 1, 4, "bgra8").unwrap(), [3, 2, 1]);
+        assert_eq!(&*raw_to_rgb(&px[..1], 1, 1, 1, "mono8").unwrap(), [1, 1, 1]);
         let e = raw_to_rgb(&px, 1, 1, 4, "yuv422").unwrap_err().to_string();
         assert!(e.contains("'yuv422' is not supported"), "{e}");
         assert!(raw_to_rgb(&px, 2, 2, 6, "rgb8").is_err());

@@ -1,8 +1,8 @@
 //! `pve import`: recorded MCAP logs (rosbag2 bags, Foxglove recordings) to the dataset
 //! directory `pve collect` writes, so train, encode, probe and viz run on them unchanged.
 //!
-//! Each file is read twice. The first pass reads the frames' log times and every scalar the
-//! config names (action, targets, reward); control ticks at `period` over the file's log time,
+//! Each file is read twice. The first pass reads the frames' times and every scalar the
+//! config names (action, targets, reward); control ticks at `period` over the file's time,
 //! from its first frame, take the latest frame and the latest value of each at or before the
 //! tick. A tick where one is missing or older than `gap` is dropped, and ends the run of ticks;
 //! each run is cut into episodes of `steps` ticks. The second pass decodes only the frames the
@@ -255,12 +255,16 @@ const STAMPS: [(&str, &str); 3] = [
     ("timestamp.sec", "timestamp.nsec"),
 ];
 
-/// A message's stamp in nanoseconds, if its type has one of [`STAMPS`].
-fn stamp(codec: &Codec, msg: &codec::Decoded, stamps: &[(FieldPath, FieldPath)]) -> Result<Option<u64>> {
-    for (s, n) in stamps {
-        if codec.check(s).is_err() || codec.check(n).is_err() {
-            continue;
-        }
+/// The [`STAMPS`] a channel's schema has (all of them for JSON, which has no schema: each
+/// message is tried), found once per channel.
+fn stamp_candidates(codec: &Codec, stamps: &[(FieldPath, FieldPath)]) -> Vec<usize> {
+    (0..stamps.len()).filter(|&i| codec.check(&stamps[i].0).is_ok() && codec.check(&stamps[i].1).is_ok()).collect()
+}
+
+/// A message's stamp in nanoseconds, from the first of `candidates` it carries.
+fn stamp(msg: &codec::Decoded, stamps: &[(FieldPath, FieldPath)], candidates: &[usize]) -> Result<Option<u64>> {
+    for &i in candidates {
+        let (s, n) = &stamps[i];
         let (Ok(sec), Ok(nsec)) = (msg.num(s), msg.num(n)) else { continue };
         ensure!(sec >= 0.0 && nsec >= 0.0, "negative header stamp {sec} s {nsec} ns");
         return Ok(Some(sec as u64 * 1_000_000_000 + nsec as u64));
@@ -285,7 +289,8 @@ fn scan(buf: &[u8], file: &Path, cfg: &ImportConfig, sources: &[Source], report:
     let mut frames: Vec<u64> = Vec::new();
     let mut streams: Vec<Stream> = vec![Vec::new(); sources.len()];
     let mut last_time: HashMap<String, u64> = HashMap::new();
-    let mut checked: HashMap<u16, ()> = HashMap::new();
+    // Per channel, on first sight: which stamps its schema has.
+    let mut checked: HashMap<u16, Vec<usize>> = HashMap::new();
     let mut image_kind: Option<ImageKind> = None;
     let stamps: Vec<(FieldPath, FieldPath)> = STAMPS
         .iter()
@@ -296,33 +301,7 @@ fn scan(buf: &[u8], file: &Path, cfg: &ImportConfig, sources: &[Source], report:
         let Some(t) = report.topics.get_mut(topic) else { return Ok(()) };
         let at = || format!("{}: topic {topic} at log time {} ns", file.display(), m.log_time);
         let codec = codecs.get(&m.channel, file)?;
-        let is_source = sources.iter().any(|s| s.topic == topic);
-        let msg = match (is_source, cfg.time) {
-            (true, _) | (false, TimeSource::Header) => Some(codec.decode(&m.data).with_context(at)?),
-            _ => None,
-        };
-        let stamp = match (&msg, cfg.time) {
-            (Some(msg), TimeSource::Header) => stamp(codec, msg, &stamps).with_context(at)?,
-            _ => None,
-        };
-        let (time, clock) = stamp.map_or((m.log_time, "log time"), |s| (s, "header stamp"));
-        if let Some(&prev) = last_time.get(topic) {
-            ensure!(
-                time >= prev,
-                "{}: {clock} goes backwards, from {prev} ns to {time} ns (expected messages in time order)",
-                at()
-            );
-        }
-        last_time.insert(topic.to_string(), time);
-        if t.read == 0 {
-            t.first_ns = time;
-            t.time = clock.into();
-        }
-        t.read += 1;
-        t.last_ns = time;
-        t.schema = schema_name(&m.channel);
-        t.encoding = m.channel.message_encoding.clone();
-        if checked.insert(m.channel.id, ()).is_none() {
+        if !checked.contains_key(&m.channel.id) {
             let ctx = || format!("{}: topic {topic} (schema {})", file.display(), schema_name(&m.channel));
             if topic == cfg.image.topic {
                 let kind = ImageKind::of_schema(&schema_name(&m.channel)).with_context(ctx)?;
@@ -338,7 +317,39 @@ fn scan(buf: &[u8], file: &Path, cfg: &ImportConfig, sources: &[Source], report:
                     codec.check(p).with_context(|| format!("{} for the {}", ctx(), s.what))?;
                 }
             }
+            t.schema = schema_name(&m.channel);
+            t.encoding = m.channel.message_encoding.clone();
+            checked.insert(m.channel.id, stamp_candidates(codec, &stamps));
         }
+        let is_source = sources.iter().any(|s| s.topic == topic);
+        let msg = match (is_source, cfg.time) {
+            (true, _) | (false, TimeSource::Header) => Some(codec.decode(&m.data).with_context(at)?),
+            _ => None,
+        };
+        let stamp = match (&msg, cfg.time) {
+            (Some(msg), TimeSource::Header) => stamp(msg, &stamps, &checked[&m.channel.id]).with_context(at)?,
+            _ => None,
+        };
+        let (time, clock) = stamp.map_or((m.log_time, "log time"), |s| (s, "header stamp"));
+        match last_time.get_mut(topic) {
+            Some(prev) => {
+                ensure!(
+                    time >= *prev,
+                    "{}: {clock} goes backwards, from {prev} ns to {time} ns (expected messages in time order)",
+                    at()
+                );
+                *prev = time;
+            }
+            None => {
+                last_time.insert(topic.to_string(), time);
+            }
+        }
+        if t.read == 0 {
+            t.first_ns = time;
+            t.time = clock.into();
+        }
+        t.read += 1;
+        t.last_ns = time;
         if topic == cfg.image.topic {
             frames.push(time);
         }
