@@ -17,10 +17,11 @@ pub fn stderr(v: &[f64]) -> f64 {
     (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (v.len() - 1) as f64).sqrt() / (v.len() as f64).sqrt()
 }
 
-/// The median (the upper one of an even count). Panics on an empty vector.
+/// The median (the mean of the middle two of an even count). Panics on an empty vector.
 pub fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
+    let n = v.len();
+    if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) }
 }
 
 /// Smallest and largest value (infinite for an empty iterator).
@@ -94,6 +95,7 @@ mod tests {
         // Sample std of 1, 2, 3 is 1; over sqrt(3).
         assert!((stderr(&[1.0, 2.0, 3.0]) - 1.0 / 3f64.sqrt()).abs() < 1e-12);
         assert_eq!(median(vec![3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(median(vec![4.0, 1.0, 3.0, 2.0]), 2.5);
         assert_eq!(min_max([2.0, -1.0, 5.0]), (-1.0, 5.0));
     }
 

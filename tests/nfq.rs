@@ -34,6 +34,15 @@ impl Env for Chain {
         self.pos = 0;
         Ok(self.state())
     }
+    fn reset_random(&mut self, rng: &mut rand_chacha::ChaCha8Rng) -> anyhow::Result<Vec<f32>> {
+        use rand::Rng;
+        self.pos = rng.random_range(0..self.n);
+        Ok(self.state())
+    }
+    fn goal_state(&mut self, _rng: &mut rand_chacha::ChaCha8Rng) -> anyhow::Result<Vec<f32>> {
+        self.pos = self.n - 1;
+        Ok(self.state())
+    }
     fn step(&mut self, action: usize) -> anyhow::Result<Outcome> {
         self.pos = match action {
             0 => self.pos.saturating_sub(1),
@@ -48,7 +57,14 @@ impl Env for Chain {
 #[test]
 fn nfq_learns_the_optimal_policy_of_a_chain() {
     let mut env = Chain { n: 6, pos: 0, horizon: 12 };
-    let cfg = NfqConfig { epochs: 30, hidden: 32, epsilon: 0.3, fit_epochs: 30, ..Default::default() };
+    let cfg = NfqConfig {
+        preset: "paper".into(),
+        epochs: 30,
+        hidden: 32,
+        epsilon: 0.3,
+        fit_epochs: 30,
+        ..Default::default()
+    };
     let (q, curve) = algorithm::run_trial(&mut env, &cfg, 0, &mut |_| {}).unwrap();
     // Optimal return: 0.2 + 0.4 + 0.6 + 0.8 walking to the end, then 8 decisions at 1.
     let optimal = 10.0;
@@ -75,7 +91,7 @@ fn nfq_learns_the_optimal_policy_of_a_chain() {
 
 #[test]
 fn nfq_trials_are_reproducible() {
-    let cfg = NfqConfig { epochs: 4, hidden: 16, ..Default::default() };
+    let cfg = NfqConfig { epochs: 4, hidden: 16, hints: 2, ..Default::default() };
     let run = || {
         let mut env = Chain { n: 4, pos: 0, horizon: 6 };
         let (_, r) = algorithm::run_trial(&mut env, &cfg, 3, &mut |_| {}).unwrap();
@@ -184,6 +200,13 @@ fn bad_nfq_settings_are_named() {
     assert!(bad.validate().unwrap_err().to_string().contains("nfq.trials"));
     let bad = NfqConfig { rprop_step0: 2.0, rprop_step_max: 1.0, ..Default::default() };
     assert!(bad.validate().unwrap_err().to_string().contains("nfq.rprop_step0"));
+    let bad = NfqConfig { preset: "literal".into(), ..Default::default() };
+    let e = bad.validate().unwrap_err().to_string();
+    assert!(e.contains("nfq.preset") && e.contains("literal") && e.contains("paper"), "{e}");
+    let bad = NfqConfig { random_starts: Some(1.5), ..Default::default() };
+    assert!(bad.validate().unwrap_err().to_string().contains("nfq.random_starts"));
+    let bad = NfqConfig { episodes_per_epoch: Some(0), ..Default::default() };
+    assert!(bad.validate().unwrap_err().to_string().contains("nfq.episodes_per_epoch"));
     // A repeat alone is fine: the horizon comes from the task.
     let ok = NfqConfig { action_repeat: Some(2), ..Default::default() }.resolve(Task::Pendulum);
     ok.validate().unwrap();
@@ -297,4 +320,112 @@ fn the_goal_cost_is_zero_only_in_the_goal_region() {
     env.reset().unwrap();
     let o = env.step(1).unwrap();
     assert!((o.rescaled - (o.reward - 4.0)).abs() < 1e-12);
+}
+
+/// A preset sets the defaults of its keys, keys given beside it win, and resolving records the
+/// values used.
+#[test]
+fn presets_fill_their_keys_and_explicit_keys_win() {
+    let paper: NfqConfig = toml::from_str("preset = \"paper\"").unwrap();
+    let paper = paper.resolve(Task::Pendulum);
+    assert_eq!(
+        (paper.episodes_per_epoch, paper.random_starts, paper.discount, paper.horizon_terminal),
+        (Some(1), Some(0.0), Some(1.0), Some(true))
+    );
+    let tuned: NfqConfig = toml::from_str("discount = 0.9").unwrap();
+    let tuned = tuned.resolve(Task::Pendulum);
+    assert_eq!(tuned.preset, "tuned");
+    assert_eq!(
+        (tuned.episodes_per_epoch, tuned.random_starts, tuned.discount, tuned.horizon_terminal),
+        (Some(3), Some(1.0), Some(0.9), Some(false))
+    );
+    let e = toml::from_str::<NfqConfig>("dicount = 0.9").unwrap_err().to_string();
+    assert!(e.contains("dicount"), "{e}");
+}
+
+/// Counts the episodes that start at the control start and at random states.
+struct Counting {
+    chain: Chain,
+    resets: usize,
+    random: usize,
+}
+
+impl Env for Counting {
+    fn state_dim(&self) -> usize {
+        self.chain.state_dim()
+    }
+    fn n_actions(&self) -> usize {
+        3
+    }
+    fn horizon(&self) -> usize {
+        self.chain.horizon
+    }
+    fn max_cost(&self) -> f64 {
+        self.chain.max_cost()
+    }
+    fn reset(&mut self) -> anyhow::Result<Vec<f32>> {
+        self.resets += 1;
+        self.chain.reset()
+    }
+    fn reset_random(&mut self, rng: &mut rand_chacha::ChaCha8Rng) -> anyhow::Result<Vec<f32>> {
+        self.random += 1;
+        self.chain.reset_random(rng)
+    }
+    fn goal_state(&mut self, rng: &mut rand_chacha::ChaCha8Rng) -> anyhow::Result<Vec<f32>> {
+        self.chain.goal_state(rng)
+    }
+    fn step(&mut self, action: usize) -> anyhow::Result<Outcome> {
+        self.chain.step(action)
+    }
+}
+
+/// `random_starts` is the fraction of exploration episodes from random states (evaluations
+/// always start at the control start); `hints` adds one terminal zero-cost transition per
+/// action per hint state.
+#[test]
+fn random_starts_and_hints_shape_the_batch() {
+    let run = |random_starts: f64, hints: usize| {
+        let mut env = Counting { chain: Chain { n: 5, pos: 0, horizon: 6 }, resets: 0, random: 0 };
+        let cfg = NfqConfig {
+            epochs: 10,
+            hidden: 8,
+            episodes_per_epoch: Some(2),
+            random_starts: Some(random_starts),
+            hints,
+            ..Default::default()
+        };
+        let (_, curve) = algorithm::run_trial(&mut env, &cfg, 0, &mut |_| {}).unwrap();
+        (env.resets, env.random, curve[0].transitions)
+    };
+    assert_eq!(run(0.0, 0), (30, 0, 12), "control starts only: 2 exploration + 1 evaluation per epoch");
+    assert_eq!(run(1.0, 0), (10, 20, 12), "every exploration episode from a random state");
+    let (resets, random, _) = run(0.5, 0);
+    assert_eq!(resets + random, 30);
+    assert!(random > 3 && random < 17, "about half of 20 from random states: {random}");
+    assert_eq!(run(0.0, 4).2, 12 + 4 * 3, "4 hint states x 3 actions");
+}
+
+/// Random and goal-region starts are states of the task: the true state matches the simulator,
+/// and goal states lie in the goal region nearly at rest.
+#[test]
+fn random_and_goal_states_are_observed_from_the_simulator() {
+    use pve::data::sim::Simulator;
+    use pve::stages::nfq::{TaskEnv, View};
+    use rand::SeedableRng;
+    let cfg = NfqConfig { goal_angle: 0.2, ..Default::default() }.resolve(Task::Pendulum);
+    let mut sim = Simulator::headless(Task::Pendulum).unwrap();
+    let mut env = TaskEnv::new(&mut sim, View::TrueState, &cfg, (vec![0.0; 3], vec![1.0; 3]));
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    let mut spread = 0.0f64;
+    for _ in 0..20 {
+        let s = env.reset_random(&mut rng).unwrap();
+        let (q, v) = (env.sim.qpos()[0], env.sim.qvel()[0]);
+        assert!((s[0] as f64 - q.cos()).abs() < 1e-6 && (s[1] as f64 - q.sin()).abs() < 1e-6);
+        assert!((s[2] as f64 - v).abs() < 1e-5);
+        spread = spread.max(v.abs());
+        let g = env.goal_state(&mut rng).unwrap();
+        assert!(Task::Pendulum.in_goal(env.sim.qpos(), 0.2), "goal state outside the goal region");
+        assert!(g[0] as f64 >= 0.2f64.cos() && g[2].abs() < 0.2, "{g:?}");
+    }
+    assert!(spread > 1.0, "random starts should move: fastest {spread}");
 }

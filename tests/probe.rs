@@ -121,7 +121,8 @@ fn regressor_gradients_match_candle_autograd() {
     let net = Mlp::new(&sizes, pve::model::mlp::Activation::Relu, &mut rng);
     let x: Vec<f32> = (0..n * sizes[0]).map(|_| rng.random_range(-1.0..1.0)).collect();
     let y: Vec<f32> = (0..n * sizes[3]).map(|_| rng.random_range(-1.0..1.0)).collect();
-    let (loss, grads) = net.mse_gradient(&x, &y, n);
+    let mut scratch = pve::model::mlp::Scratch::default();
+    let (loss, grads) = net.mse_gradient(&mut scratch, &x, &y, n);
 
     let dev = Device::Cpu;
     let vars: Vec<(Var, Var)> = (0..3)

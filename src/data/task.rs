@@ -202,6 +202,24 @@ impl Task {
         out
     }
 
+    /// A state in the goal region of [`Task::in_goal`] with `angle`, nearly at rest, for NFQ's
+    /// hint-to-goal transitions: the pole within `angle` of upright and moving slower than
+    /// `angle` rad/s (cart within 0.5 of the centre, slower than 0.5); the ball resting in
+    /// the cup. Returns (qpos, qvel).
+    pub fn goal_state(self, angle: f64, rng: &mut impl Rng) -> (Vec<f64>, Vec<f64>) {
+        let mut u = |lo: f64, hi: f64| rng.random_range(lo..hi);
+        match self {
+            Task::Pendulum => (vec![u(-angle, angle)], vec![u(-angle, angle)]),
+            Task::Cartpole => (vec![u(-0.5, 0.5), u(-angle, angle)], vec![u(-0.5, 0.5), u(-angle, angle)]),
+            Task::BallInCup => {
+                let (cx, cz) = (u(-0.18, 0.18), u(-0.18, 0.18));
+                let (dx, dz) = (u(-0.06, 0.06), u(0.0, 0.05));
+                let (vx, vz) = (u(-0.2, 0.2), u(-0.2, 0.2));
+                (vec![cx, cz, cx + dx, cz + dz], vec![vx, vz, vx, vz])
+            }
+        }
+    }
+
     /// A random start for data collection: positions and velocities drawn uniformly from the
     /// ranges documented in the README. Returns (qpos, qvel).
     pub fn random_start(self, rng: &mut impl Rng) -> (Vec<f64>, Vec<f64>) {

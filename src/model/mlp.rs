@@ -60,9 +60,30 @@ pub struct Mlp {
 }
 
 /// Gradients of the loss, shaped like the network's parameters.
+#[derive(Clone, Default)]
 pub struct Gradients {
     pub weights: Vec<Vec<f32>>,
     pub biases: Vec<Vec<f32>>,
+}
+
+/// The buffers [`Mlp::gradient`] keeps from one call to the next, so a fit allocates nothing
+/// per epoch: a fresh set of multi-megabyte buffers each epoch cost page faults and zeroing
+/// (9-16% of an NFQ fit's time).
+#[derive(Default)]
+pub struct Scratch {
+    chunks: Vec<ChunkScratch>,
+    total: Gradients,
+}
+
+/// One chunk's activations, backward buffers, gradient and loss.
+#[derive(Default)]
+struct ChunkScratch {
+    outs: Vec<Vec<f32>>,
+    /// The gradient at the current layer's pre-activation, and at the layer below.
+    delta: Vec<f32>,
+    below: Vec<f32>,
+    grads: Gradients,
+    loss: f32,
 }
 
 impl Mlp {
@@ -81,36 +102,38 @@ impl Mlp {
         self.sizes.len() - 1
     }
 
-    /// Every layer's output for `n` rows of `x` (the last one is the prediction).
-    fn activations(&self, x: &[f32], n: usize) -> Vec<Vec<f32>> {
+    /// Every layer's output for `n` rows of `x` (the last one is the prediction), into `outs`.
+    fn activations(&self, x: &[f32], n: usize, outs: &mut Vec<Vec<f32>>) {
         assert_eq!(x.len(), n * self.sizes[0]);
-        let mut outs: Vec<Vec<f32>> = Vec::with_capacity(self.layers());
+        outs.resize_with(self.layers(), Vec::new);
         for l in 0..self.layers() {
             let (fan_in, fan_out) = (self.sizes[l], self.sizes[l + 1]);
-            let input = if l == 0 { x } else { &outs[l - 1] };
-            let mut z: Vec<f32> = Vec::with_capacity(n * fan_out);
+            let (below, here) = outs.split_at_mut(l);
+            let input = if l == 0 { x } else { &below[l - 1] };
+            let z = &mut here[0];
+            z.clear();
             for _ in 0..n {
                 z.extend_from_slice(&self.biases[l]);
             }
-            matmul(n, fan_out, fan_in, &mut z, true, input, fan_in, 1, &self.weights[l], fan_out, 1);
+            matmul(n, fan_out, fan_in, z, true, input, fan_in, 1, &self.weights[l], fan_out, 1);
             if l + 1 < self.layers() {
-                self.activation.apply(&mut z);
+                self.activation.apply(z);
             }
-            outs.push(z);
         }
-        outs
     }
 
     /// Predictions for `n` rows of `x` (n x sizes[L]).
     pub fn forward(&self, x: &[f32], n: usize) -> Vec<f32> {
-        self.activations(x, n).pop().unwrap_or_default()
+        let mut outs = Vec::new();
+        self.activations(x, n, &mut outs);
+        outs.pop().unwrap_or_default()
     }
 
     /// The mean squared error over all n x d_out entries and its gradient.
-    pub fn mse_gradient(&self, x: &[f32], y: &[f32], n: usize) -> (f32, Gradients) {
+    pub fn mse_gradient<'s>(&self, scratch: &'s mut Scratch, x: &[f32], y: &[f32], n: usize) -> (f32, &'s Gradients) {
         assert_eq!(y.len(), n * self.sizes[self.layers()]);
         let count = y.len() as f32;
-        self.gradient(x, n, |first, pred| {
+        self.gradient(scratch, x, n, |first, pred| {
             let y = &y[first * self.sizes[self.layers()]..][..pred.len()];
             let loss = pred.iter().zip(y).map(|(p, t)| (p - t) * (p - t)).sum::<f32>() / count;
             (loss, pred.iter().zip(y).map(|(p, t)| 2.0 * (p - t) / count).collect())
@@ -124,62 +147,75 @@ impl Mlp {
     /// Rows run in chunks of [`CHUNK`], in parallel, each chunk forward and backward while its
     /// activations are in the core's cache; the chunks' losses and gradients are summed in
     /// chunk order. The chunks are fixed by `n`, so the bits do not depend on the thread count.
-    pub fn gradient(
+    pub fn gradient<'s>(
         &self,
+        scratch: &'s mut Scratch,
         x: &[f32],
         n: usize,
         loss: impl Fn(usize, &[f32]) -> (f32, Vec<f32>) + Sync,
-    ) -> (f32, Gradients) {
+    ) -> (f32, &'s Gradients) {
         assert!(n >= 1, "a gradient needs at least one row");
         let d_in = self.sizes[0];
-        let chunk = |&(a, b): &(usize, usize)| {
+        let chunk = |(c, &(a, b)): (&mut ChunkScratch, &(usize, usize))| {
             let x = &x[a * d_in..b * d_in];
-            let outs = self.activations(x, b - a);
-            let (value, dz) = loss(a, &outs[self.layers() - 1]);
-            (value, self.backward(x, b - a, &outs, dz))
+            self.activations(x, b - a, &mut c.outs);
+            let (value, dz) = loss(a, &c.outs[self.layers() - 1]);
+            c.loss = value;
+            c.delta = dz;
+            self.backward(x, b - a, c);
         };
-        let chunks: Vec<(usize, usize)> = (0..n).step_by(CHUNK).map(|a| (a, (a + CHUNK).min(n))).collect();
+        let ranges: Vec<(usize, usize)> = (0..n).step_by(CHUNK).map(|a| (a, (a + CHUNK).min(n))).collect();
+        scratch.chunks.resize_with(ranges.len(), ChunkScratch::default);
+        let chunks = &mut scratch.chunks[..ranges.len()];
         // One chunk (the probe's batches, NFQ's first epochs) runs on the calling thread: handing
         // it to the pool would only add a round trip.
-        let parts: Vec<(f32, Gradients)> =
-            if chunks.len() > 1 { chunks.par_iter().map(chunk).collect() } else { chunks.iter().map(chunk).collect() };
-        let mut parts = parts.into_iter();
-        let (mut value, mut total) = parts.next().expect("at least one chunk");
-        for (v, p) in parts {
-            value += v;
-            for (t, p) in total.weights.iter_mut().chain(&mut total.biases).zip(p.weights.iter().chain(&p.biases)) {
+        if ranges.len() > 1 {
+            chunks.par_iter_mut().zip(&ranges).for_each(chunk);
+        } else {
+            chunks.iter_mut().zip(&ranges).for_each(chunk);
+        }
+        let total = &mut scratch.total;
+        total.clone_from(&chunks[0].grads);
+        let mut value = chunks[0].loss;
+        for c in &chunks[1..] {
+            value += c.loss;
+            for (t, p) in
+                total.weights.iter_mut().chain(&mut total.biases).zip(c.grads.weights.iter().chain(&c.grads.biases))
+            {
                 t.iter_mut().zip(p).for_each(|(t, p)| *t += p);
             }
         }
-        (value, total)
+        (value, &scratch.total)
     }
 
-    /// The gradient of one chunk of rows, from its activations `outs` and the loss's gradient
-    /// `dz` at its predictions.
-    fn backward(&self, x: &[f32], n: usize, outs: &[Vec<f32>], mut dz: Vec<f32>) -> Gradients {
-        // dz: the gradient at the current layer's pre-activation, walked from the top down.
-        let mut grads = Gradients { weights: vec![Vec::new(); self.layers()], biases: vec![Vec::new(); self.layers()] };
+    /// One chunk's gradient, from its activations `c.outs` and the loss's gradient `c.delta` at
+    /// its predictions, into `c.grads`.
+    fn backward(&self, x: &[f32], n: usize, c: &mut ChunkScratch) {
+        let ChunkScratch { outs, delta, below, grads, .. } = c;
+        grads.weights.resize_with(self.layers(), Vec::new);
+        grads.biases.resize_with(self.layers(), Vec::new);
+        // delta: the gradient at the current layer's pre-activation, walked from the top down.
         for l in (0..self.layers()).rev() {
             let (fan_in, fan_out) = (self.sizes[l], self.sizes[l + 1]);
             let input = if l == 0 { x } else { &outs[l - 1] };
-            // dW = input^T dz (fan_in x fan_out); db = column sums of dz.
-            let mut dw = vec![0.0; fan_in * fan_out];
-            matmul(fan_in, fan_out, n, &mut dw, false, input, 1, fan_in, &dz, fan_out, 1);
-            let mut db = vec![0.0; fan_out];
-            for row in dz.chunks(fan_out) {
+            // dW = input^T delta (fan_in x fan_out); db = column sums of delta.
+            let dw = &mut grads.weights[l];
+            dw.resize(fan_in * fan_out, 0.0);
+            matmul(fan_in, fan_out, n, dw, false, input, 1, fan_in, delta, fan_out, 1);
+            let db = &mut grads.biases[l];
+            db.clear();
+            db.resize(fan_out, 0.0);
+            for row in delta.chunks(fan_out) {
                 db.iter_mut().zip(row).for_each(|(s, v)| *s += v);
             }
-            grads.weights[l] = dw;
-            grads.biases[l] = db;
             if l > 0 {
-                // d input = dz W^T, through the activation that produced the input.
-                let mut dh = vec![0.0; n * fan_in];
-                matmul(n, fan_in, fan_out, &mut dh, false, &dz, fan_out, 1, &self.weights[l], 1, fan_out);
-                self.activation.backward(&mut dh, input);
-                dz = dh;
+                // d input = delta W^T, through the activation that produced the input.
+                below.resize(n * fan_in, 0.0);
+                matmul(n, fan_in, fan_out, below, false, delta, fan_out, 1, &self.weights[l], 1, fan_out);
+                self.activation.backward(&mut below[..n * fan_in], input);
+                std::mem::swap(delta, below);
             }
         }
-        grads
     }
 
     /// Every parameter slice (weights and bias of each layer), in the order of
@@ -210,8 +246,10 @@ mod tests {
         let mut net = Mlp::new(&[2, 16, 16, 3], Activation::Sigmoid, &mut rng);
         net.weights.iter_mut().flatten().for_each(|w| *w *= 400.0);
         let x: Vec<f32> = (0..40).map(|i| (i as f32 - 20.0) * 0.3).collect();
-        let (_, g) = net.gradient(&x, 20, |_, p| (0.0, p.iter().map(|v| v * 1e-3).collect()));
-        let outs = net.activations(&x, 20);
+        let mut scratch = Scratch::default();
+        let (_, g) = net.gradient(&mut scratch, &x, 20, |_, p| (0.0, p.iter().map(|v| v * 1e-3).collect()));
+        let mut outs = Vec::new();
+        net.activations(&x, 20, &mut outs);
         assert!(outs.iter().flatten().any(|&a| a == 0.0), "the test should saturate some units");
         assert!(outs.iter().flatten().chain(g.slices().into_iter().flatten()).all(|v| !v.is_subnormal()));
     }
@@ -225,7 +263,8 @@ mod tests {
         let n = 7;
         let x: Vec<f32> = (0..n * 3).map(|i| ((i * 37 % 11) as f32 - 5.0) / 4.0).collect();
         let mask: Vec<f32> = (0..n * 2).map(|i| (i % 3 == 0) as u8 as f32).collect();
-        let (loss, g) = net.gradient(&x, n, |first, p| {
+        let mut scratch = Scratch::default();
+        let (loss, g) = net.gradient(&mut scratch, &x, n, |first, p| {
             let mask = &mask[first * 2..][..p.len()];
             let loss = p.iter().zip(mask).map(|(p, m)| m * (p - 0.5) * (p - 0.5)).sum::<f32>() / n as f32;
             (loss, p.iter().zip(mask).map(|(p, m)| 2.0 * m * (p - 0.5) / n as f32).collect())

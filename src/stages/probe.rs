@@ -105,6 +105,7 @@ pub fn regress(
         Some(s) => (s.div_ceil(n.div_ceil(bs)), s),
         None => (cfg.epochs, usize::MAX),
     };
+    let mut scratch = crate::model::mlp::Scratch::default();
     for epoch in 0..epochs {
         for i in (1..n).rev() {
             order.swap(i, rng.random_range(0..=i));
@@ -120,9 +121,9 @@ pub fn regress(
                 xb.extend_from_slice(&x_train[r * d_in..(r + 1) * d_in]);
                 yb.extend_from_slice(&y_train[r * d_out..(r + 1) * d_out]);
             }
-            let (loss, grads) = net.mse_gradient(&xb, &yb, chunk.len());
+            let (loss, grads) = net.mse_gradient(&mut scratch, &xb, &yb, chunk.len());
             ensure!(loss.is_finite(), "probe regressor: the training loss became {loss} in epoch {epoch}");
-            adam.step(&mut net, &grads);
+            adam.step(&mut net, grads);
         }
     }
     let pred = net.forward(&to_f32(x_test), x_test.len() / d_in);

@@ -4,16 +4,19 @@
 //! - the Q-network is fully connected, 2 hidden layers of 250 sigmoid units, with one linear
 //!   output per discrete action (one forward pass scores every action);
 //! - rewards are rescaled to be non-positive (`reward - 1` per control step, so 0 is the best a
-//!   step can do) and nothing is discounted (`discount = 1`): Q(s, a) estimates the sum of the
-//!   rescaled rewards still to come in the episode, and the last transition of an episode is
-//!   terminal (its target is its own reward). The state holds no time, so near the horizon
-//!   this is an approximation any undiscounted NFQ on a fixed horizon makes;
+//!   step can do): Q(s, a) estimates the rescaled rewards still to come, discounted by
+//!   `discount` per decision. The paper omits discounting and ends each episode with a
+//!   terminal transition (preset "paper"); the state holds no time, so an undiscounted Q on a
+//!   fixed horizon is an approximation, and the default preset ("tuned") discounts by 0.95
+//!   and leaves the horizon out;
 //! - growing batch: every epoch collects episodes with the greedy policy plus epsilon-random
-//!   exploration, adds their transitions to one batch, then runs `iterations` Q-iterations
-//!   (targets from the current network, then `fit_epochs` full-batch Rprop epochs, warm-started
-//!   from the current weights), then evaluates the greedy policy. The paper's "We trained it two
-//!   times for 30 episodes after each training epoch" is read as 2 Q-iterations of 30 Rprop
-//!   epochs each (both configurable).
+//!   exploration (from the control start, or from random states of the task), adds their
+//!   transitions to one batch (optionally with hint-to-goal transitions), then runs
+//!   `iterations` Q-iterations (targets from the current network, then `fit_epochs`
+//!   full-batch Rprop epochs, warm-started from the current weights), then evaluates the
+//!   greedy policy from the control start. The paper's "We trained it two times for 30
+//!   episodes after each training epoch" is read as 2 Q-iterations of 30 Rprop epochs each
+//!   (both configurable).
 //!
 //! Targets are clamped to [-H, 0], with H the largest undiscounted return magnitude of an
 //! episode (the rescaled rewards are in [-1, 0] per control step), and the network fits Q / H,
@@ -25,7 +28,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::model::mlp::{Activation, Mlp};
+use crate::model::mlp::{Activation, Mlp, Scratch};
 use crate::model::rprop::Rprop;
 
 /// A control problem with discrete actions, seen through some state representation.
@@ -42,6 +45,12 @@ pub trait Env {
     }
     /// Starts an episode from the task's control start; returns the first state.
     fn reset(&mut self) -> Result<Vec<f32>>;
+    /// Starts an exploration episode from a state drawn from the task's start distribution
+    /// (`NfqConfig::random_starts`); returns the first state.
+    fn reset_random(&mut self, rng: &mut ChaCha8Rng) -> Result<Vec<f32>>;
+    /// A state drawn from the task's goal region, nearly at rest (hint-to-goal,
+    /// `NfqConfig::hints`).
+    fn goal_state(&mut self, rng: &mut ChaCha8Rng) -> Result<Vec<f32>>;
     /// Applies a discrete action for one decision.
     fn step(&mut self, action: usize) -> Result<Outcome>;
 }
@@ -69,6 +78,9 @@ pub struct Transition {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct NfqConfig {
+    /// The defaults of `episodes_per_epoch`, `random_starts`, `discount` and
+    /// `horizon_terminal` (see [`PRESETS`]); keys set beside it win.
+    pub preset: String,
     /// Base seed; trial i uses seed + i for every state source (same seeds across sources).
     pub seed: u64,
     /// Independent trials per state source (the paper: 50).
@@ -86,12 +98,16 @@ pub struct NfqConfig {
     pub iterations: usize,
     /// Full-batch Rprop epochs per Q-iteration (the paper: "30").
     pub fit_epochs: usize,
-    /// Exploration episodes collected per epoch.
-    pub episodes_per_epoch: usize,
+    /// Exploration episodes collected per epoch (default: the preset's).
+    pub episodes_per_epoch: Option<usize>,
     /// Probability of a uniformly random action in exploration episodes.
     pub epsilon: f64,
-    /// 1 = no discounting (the paper); kept as an option.
-    pub discount: f64,
+    /// Fraction of exploration episodes that start from a random state of the task (the
+    /// collect stage's start distribution) instead of the control start; evaluations always
+    /// start from the control start (default: the preset's; the paper: 0).
+    pub random_starts: Option<f64>,
+    /// Per decision; 1 = no discounting (the paper). Default: the preset's.
+    pub discount: Option<f64>,
     /// What the Q-function learns to minimise: "reward" (the paper's reading: `1 - reward` per
     /// control step) or "goal" (Riedmiller's NFQ: `goal_cost` per control step outside the
     /// task's goal region, 0 inside).
@@ -101,9 +117,14 @@ pub struct NfqConfig {
     pub goal_angle: f64,
     /// Cost per control step outside the goal region (`cost = "goal"`).
     pub goal_cost: f64,
+    /// Riedmiller's hint-to-goal: per epoch, this many states drawn from the goal region
+    /// (`goal_angle`) join the batch as terminal transitions with target 0 for every action,
+    /// so the fit has an anchor where the cost is zero before any episode gets there.
+    pub hints: usize,
     /// Whether an episode's last transition is terminal (its target is its own cost). The
     /// state holds no time, so with `discount` < 1 the horizon is better left out (false).
-    pub horizon_terminal: bool,
+    /// Default: the preset's.
+    pub horizon_terminal: Option<bool>,
     /// How each state dimension is scaled after its mean is taken off: "per_dimension" (by its
     /// own std over the training split) or "shared" (one std for all of a source's dimensions).
     pub input_scaling: String,
@@ -120,6 +141,7 @@ pub struct NfqConfig {
 impl Default for NfqConfig {
     fn default() -> Self {
         NfqConfig {
+            preset: "tuned".into(),
             seed: 0,
             trials: 5,
             epochs: 50,
@@ -130,21 +152,42 @@ impl Default for NfqConfig {
             layers: 2,
             iterations: 2,
             fit_epochs: 30,
-            episodes_per_epoch: 1,
+            episodes_per_epoch: None,
             epsilon: 0.1,
-            discount: 1.0,
+            random_starts: None,
+            discount: None,
             optimal_width: None,
             optimal_cell: 0.05,
             cost: "reward".into(),
             goal_angle: 0.3,
             goal_cost: 0.01,
-            horizon_terminal: true,
+            hints: 0,
+            horizon_terminal: None,
             rprop_step0: 0.01,
             rprop_step_max: 1.0,
             input_scaling: "per_dimension".into(),
         }
     }
 }
+
+/// NFQ's presets: the values of the keys a preset sets.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Preset {
+    pub episodes_per_epoch: usize,
+    pub random_starts: f64,
+    pub discount: f64,
+    pub horizon_terminal: bool,
+}
+
+/// "tuned" (the default): what reaches the optimal reference on the pendulum from the true
+/// state (`docs/nfq-experiments.md`): three exploration episodes per epoch, each from a random
+/// state of the task, a discount of 0.95 per decision and no terminal horizon. "paper": the
+/// paper's literal reading: one episode per epoch from the control start, no discounting, the
+/// episode's last transition terminal.
+pub const PRESETS: [(&str, Preset); 2] = [
+    ("tuned", Preset { episodes_per_epoch: 3, random_starts: 1.0, discount: 0.95, horizon_terminal: false }),
+    ("paper", Preset { episodes_per_epoch: 1, random_starts: 0.0, discount: 1.0, horizon_terminal: true }),
+];
 
 /// The cost formulations NFQ knows (`NfqConfig::cost`).
 pub const COSTS: [&str; 2] = ["reward", "goal"];
@@ -156,8 +199,34 @@ pub const SCALINGS: [&str; 2] = ["per_dimension", "shared"];
 pub const SOURCES: [&str; 3] = ["trained", "random", "true_state"];
 
 impl NfqConfig {
-    /// Fills task defaults, so stamps and artifacts record the values used.
+    /// The preset's values; None for an unknown preset (`validate` names it).
+    pub fn preset_values(&self) -> Option<Preset> {
+        PRESETS.iter().find(|(name, _)| *name == self.preset).map(|(_, p)| *p)
+    }
+
+    fn preset_or_tuned(&self) -> Preset {
+        self.preset_values().unwrap_or(PRESETS[0].1)
+    }
+
+    pub fn episodes_per_epoch(&self) -> usize {
+        self.episodes_per_epoch.unwrap_or(self.preset_or_tuned().episodes_per_epoch)
+    }
+    pub fn random_starts(&self) -> f64 {
+        self.random_starts.unwrap_or(self.preset_or_tuned().random_starts)
+    }
+    pub fn discount(&self) -> f64 {
+        self.discount.unwrap_or(self.preset_or_tuned().discount)
+    }
+    pub fn horizon_terminal(&self) -> bool {
+        self.horizon_terminal.unwrap_or(self.preset_or_tuned().horizon_terminal)
+    }
+
+    /// Fills task and preset defaults, so stamps and artifacts record the values used.
     pub fn resolve(mut self, task: crate::data::task::Task) -> NfqConfig {
+        self.episodes_per_epoch = Some(self.episodes_per_epoch());
+        self.random_starts = Some(self.random_starts());
+        self.discount = Some(self.discount());
+        self.horizon_terminal = Some(self.horizon_terminal());
         self.horizon.get_or_insert(task.control_horizon());
         self.action_repeat.get_or_insert(task.action_repeat());
         self.optimal_width.get_or_insert(task.optimal_width());
@@ -171,6 +240,12 @@ impl NfqConfig {
     }
 
     pub fn validate(&self) -> Result<()> {
+        ensure!(
+            self.preset_values().is_some(),
+            "nfq.preset: unknown preset '{}', expected one of {}",
+            self.preset,
+            PRESETS.map(|(n, _)| n).join(", ")
+        );
         ensure!(self.trials >= 1 && self.epochs >= 1, "nfq.trials and nfq.epochs must be at least 1");
         ensure!(!self.sources.is_empty(), "nfq.sources is empty: expected some of {}", SOURCES.join(", "));
         for (i, s) in self.sources.iter().enumerate() {
@@ -187,9 +262,15 @@ impl NfqConfig {
         }
         ensure!(self.hidden >= 1 && self.layers >= 1, "nfq.hidden and nfq.layers must be at least 1");
         ensure!(self.iterations >= 1 && self.fit_epochs >= 1, "nfq.iterations and nfq.fit_epochs must be at least 1");
-        ensure!(self.episodes_per_epoch >= 1, "nfq.episodes_per_epoch must be at least 1");
+        ensure!(self.episodes_per_epoch() >= 1, "nfq.episodes_per_epoch must be at least 1");
         ensure!((0.0..=1.0).contains(&self.epsilon), "nfq.epsilon = {}: expected 0 to 1", self.epsilon);
-        ensure!(self.discount > 0.0 && self.discount <= 1.0, "nfq.discount = {}: expected (0, 1]", self.discount);
+        ensure!(
+            (0.0..=1.0).contains(&self.random_starts()),
+            "nfq.random_starts = {}: expected a fraction from 0 to 1",
+            self.random_starts()
+        );
+        let discount = self.discount();
+        ensure!(discount > 0.0 && discount <= 1.0, "nfq.discount = {discount}: expected (0, 1]");
         ensure!(self.optimal_cell > 0.0, "nfq.optimal_cell = {}: expected > 0", self.optimal_cell);
         ensure!(
             COSTS.contains(&self.cost.as_str()),
@@ -299,8 +380,9 @@ pub fn fit(q: &mut QNet, batch: &[Transition], targets: &[f64], epochs: usize, s
         .collect();
     let mut rprop = Rprop::new(&q.net, steps.0 as f32, steps.1 as f32);
     let mut loss_value = 0.0;
+    let mut scratch = Scratch::default();
     for _ in 0..epochs {
-        let (loss, grads) = q.net.gradient(&x, n, |first, pred| {
+        let (loss, grads) = q.net.gradient(&mut scratch, &x, n, |first, pred| {
             let mut d = vec![0.0; pred.len()];
             let mut loss = 0.0;
             for (i, row) in d.chunks_mut(n_actions).enumerate() {
@@ -312,7 +394,7 @@ pub fn fit(q: &mut QNet, batch: &[Transition], targets: &[f64], epochs: usize, s
             (loss / n as f32, d)
         });
         loss_value = loss as f64;
-        rprop.step(&mut q.net, &grads);
+        rprop.step(&mut q.net, grads);
     }
     Ok(loss_value)
 }
@@ -337,10 +419,16 @@ pub struct EpochResult {
     pub fit_seconds: f64,
 }
 
-/// Runs one episode; with `epsilon` > 0 some actions are random. Returns the transitions and
-/// the episode's return.
-pub fn episode(env: &mut dyn Env, q: &QNet, epsilon: f64, rng: &mut ChaCha8Rng) -> Result<(Vec<Transition>, f64)> {
-    let mut s = env.reset()?;
+/// Runs one episode, from a random start if `random_start`; with `epsilon` > 0 some actions
+/// are random. Returns the transitions and the episode's return.
+pub fn episode(
+    env: &mut dyn Env,
+    q: &QNet,
+    epsilon: f64,
+    random_start: bool,
+    rng: &mut ChaCha8Rng,
+) -> Result<(Vec<Transition>, f64)> {
+    let mut s = if random_start { env.reset_random(rng)? } else { env.reset()? };
     let mut out = Vec::with_capacity(env.horizon());
     let mut ret = 0.0;
     for t in 0..env.horizon() {
@@ -373,17 +461,29 @@ pub fn run_trial(
     let start = std::time::Instant::now();
     let mut fit_seconds = 0.0;
     for epoch in 0..cfg.epochs {
-        for _ in 0..cfg.episodes_per_epoch {
-            batch.extend(episode(env, &q, cfg.epsilon, &mut rng)?.0);
+        let fraction = cfg.random_starts();
+        for _ in 0..cfg.episodes_per_epoch() {
+            let random_start = fraction > 0.0 && rng.random::<f64>() < fraction;
+            batch.extend(episode(env, &q, cfg.epsilon, random_start, &mut rng)?.0);
+        }
+        for _ in 0..cfg.hints {
+            let g = env.goal_state(&mut rng)?;
+            batch.extend((0..env.n_actions()).map(|action| Transition {
+                state: g.clone(),
+                action,
+                rescaled: 0.0,
+                next: g.clone(),
+                terminal: true,
+            }));
         }
         let mut loss = 0.0;
         let fit_start = std::time::Instant::now();
         for _ in 0..cfg.iterations {
-            let t = targets(&q, &batch, cfg.discount, env.max_cost())?;
+            let t = targets(&q, &batch, cfg.discount(), env.max_cost())?;
             loss = fit(&mut q, &batch, &t, cfg.fit_epochs, (cfg.rprop_step0, cfg.rprop_step_max))?;
         }
         fit_seconds += fit_start.elapsed().as_secs_f64();
-        let (eval, ret) = episode(env, &q, 0.0, &mut rng)?;
+        let (eval, ret) = episode(env, &q, 0.0, false, &mut rng)?;
         let r = EpochResult {
             epoch,
             ret,

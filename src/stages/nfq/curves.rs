@@ -35,6 +35,8 @@ pub struct SourceSummary {
     /// Mean over trials of the return averaged over the last `FINAL_EPOCHS` epochs.
     pub final_mean: f64,
     pub final_stderr: f64,
+    /// Median over trials of the same per-trial level (the issue's "median over trials").
+    pub final_median: f64,
     pub best_mean: f64,
     /// First epoch whose mean return reached 90% of the true-state final level.
     pub reaches_90: Option<usize>,
@@ -108,6 +110,7 @@ pub fn summarise(rows: &[CurveRow], cfg: &NfqConfig, optimal: Option<f64>) -> Ve
                 source: s.clone(),
                 final_mean: mean(&f),
                 final_stderr: stderr(&f),
+                final_median: crate::stats::median(f.clone()),
                 best_mean: curve.iter().copied().fold(f64::MIN, f64::max),
                 reaches_90: true_final.filter(|t| *t > 0.0).and_then(|t| curve.iter().position(|&m| m >= 0.9 * t)),
                 seconds_per_epoch: mean(&secs) / cfg.epochs as f64,
@@ -143,16 +146,20 @@ pub fn report_markdown(
             r.budget()
         );
     }
-    s += "| source | final return (mean ± s.e.) | of optimal | best epoch mean | first epoch >= 90% of true-state final | s/epoch | s/trial | fitting |\n\
-          |---|---|---|---|---|---|---|---|\n";
+    s += "| source | final return (mean ± s.e.) | of optimal | median over trials (of optimal) | best epoch mean | first epoch >= 90% of true-state final | s/epoch | s/trial | fitting |\n\
+          |---|---|---|---|---|---|---|---|---|\n";
     for r in summary {
         let reach = r.reaches_90.map_or("never".to_string(), |e| e.to_string());
         let of = r.of_optimal.map_or("-".to_string(), |f| format!("{:.0}%", 100.0 * f));
+        let median_of = optimal
+            .filter(|o| o.ret > 0.0)
+            .map_or(String::new(), |o| format!(" ({:.0}%)", 100.0 * r.final_median / o.ret));
         s += &format!(
-            "| {} | {:.2} ± {:.2} | {of} | {:.2} | {} | {:.2} | {:.1} | {:.0}% |\n",
+            "| {} | {:.2} ± {:.2} | {of} | {:.2}{median_of} | {:.2} | {} | {:.2} | {:.1} | {:.0}% |\n",
             r.source,
             r.final_mean,
             r.final_stderr,
+            r.final_median,
             r.best_mean,
             reach,
             r.seconds_per_epoch,

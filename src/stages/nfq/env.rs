@@ -3,6 +3,7 @@
 
 use anyhow::{Result, bail};
 use candle_core::{DType, Device, Tensor};
+use rand_chacha::ChaCha8Rng;
 
 use crate::data::sim::Simulator;
 use crate::data::task::Task;
@@ -30,6 +31,8 @@ pub struct TaskEnv<'a> {
     /// `cost = "goal"`: (goal_angle, goal_cost); None: the paper's `1 - reward`.
     goal: Option<(f64, f64)>,
     horizon_terminal: bool,
+    /// The goal region's half-width (hint-to-goal states).
+    goal_angle: f64,
 }
 
 impl<'a> TaskEnv<'a> {
@@ -49,7 +52,8 @@ impl<'a> TaskEnv<'a> {
             prev_sp: Vec::new(),
             frames: Vec::new(),
             goal: (cfg.cost == "goal").then_some((cfg.goal_angle, cfg.goal_cost)),
-            horizon_terminal: cfg.horizon_terminal,
+            horizon_terminal: cfg.horizon_terminal(),
+            goal_angle: cfg.goal_angle,
         }
     }
 
@@ -62,6 +66,27 @@ impl<'a> TaskEnv<'a> {
         self.frames.clear();
         let x = Tensor::from_vec(px, (n, s, s, 3), &Device::Cpu)?;
         Ok(enc.forward(&x)?.detach().to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?)
+    }
+
+    /// The state observed from (qpos, qvel): an encoder sees it over two frames one control
+    /// step apart (the action 0 held between them), so its first velocity state is measured,
+    /// not assumed 0 as at the control start.
+    fn observe_from(&mut self, qpos: &[f64], qvel: &[f64]) -> Result<Vec<f32>> {
+        self.sim.reset(qpos, qvel);
+        let state = match self.view {
+            View::TrueState => self.task.targets(self.sim.qpos(), self.sim.qvel()).iter().map(|&v| v as f32).collect(),
+            View::Encoder { alpha, .. } => {
+                self.sim.render_into(&mut self.frames)?;
+                self.sim.step(&vec![0.0; self.task.action_dim()]);
+                self.sim.render_into(&mut self.frames)?;
+                let sp = self.encode()?;
+                let (prev, now) = sp.split_at(sp.len() / 2);
+                let sv = crate::model::priors::velocity_of(now, prev, alpha);
+                self.prev_sp = now.to_vec();
+                [now.to_vec(), sv].concat()
+            }
+        };
+        Ok(self.standardise(state))
     }
 
     fn standardise(&self, mut s: Vec<f32>) -> Vec<f32> {
@@ -103,6 +128,17 @@ impl Env for TaskEnv<'_> {
             }
         };
         Ok(self.standardise(state))
+    }
+
+    /// From a random state (see `observe_from`).
+    fn reset_random(&mut self, rng: &mut ChaCha8Rng) -> Result<Vec<f32>> {
+        let (qpos, qvel) = self.task.random_start(rng);
+        self.observe_from(&qpos, &qvel)
+    }
+
+    fn goal_state(&mut self, rng: &mut ChaCha8Rng) -> Result<Vec<f32>> {
+        let (qpos, qvel) = self.task.goal_state(self.goal_angle, rng);
+        self.observe_from(&qpos, &qvel)
     }
 
     fn step(&mut self, action: usize) -> Result<Outcome> {
