@@ -161,7 +161,9 @@ impl Mlp {
             self.activations(x, b - a, &mut c.outs);
             let (value, dz) = loss(a, &c.outs[self.layers() - 1]);
             c.loss = value;
-            c.delta = dz;
+            // Copied into the kept buffer: assigning `dz` would drop the chunk-sized one.
+            c.delta.clear();
+            c.delta.extend_from_slice(&dz);
             self.backward(x, b - a, c);
         };
         let ranges: Vec<(usize, usize)> = (0..n).step_by(CHUNK).map(|a| (a, (a + CHUNK).min(n))).collect();

@@ -74,7 +74,7 @@ impl<'a> TaskEnv<'a> {
     fn observe_from(&mut self, qpos: &[f64], qvel: &[f64]) -> Result<Vec<f32>> {
         self.sim.reset(qpos, qvel);
         let state = match self.view {
-            View::TrueState => self.task.targets(self.sim.qpos(), self.sim.qvel()).iter().map(|&v| v as f32).collect(),
+            View::TrueState => self.true_state(),
             View::Encoder { alpha, .. } => {
                 self.sim.render_into(&mut self.frames)?;
                 self.sim.step(&vec![0.0; self.task.action_dim()]);
@@ -87,6 +87,11 @@ impl<'a> TaskEnv<'a> {
             }
         };
         Ok(self.standardise(state))
+    }
+
+    /// The simulator's state as the task's probe targets (the `true_state` source).
+    fn true_state(&self) -> Vec<f32> {
+        self.task.targets(self.sim.qpos(), self.sim.qvel()).iter().map(|&v| v as f32).collect()
     }
 
     fn standardise(&self, mut s: Vec<f32>) -> Vec<f32> {
@@ -118,7 +123,7 @@ impl Env for TaskEnv<'_> {
         let (qpos, qvel) = self.task.control_start();
         self.sim.reset(&qpos, &qvel);
         let state = match self.view {
-            View::TrueState => self.task.targets(self.sim.qpos(), self.sim.qvel()).iter().map(|&v| v as f32).collect(),
+            View::TrueState => self.true_state(),
             View::Encoder { .. } => {
                 self.sim.render_into(&mut self.frames)?;
                 let sp = self.encode()?;
@@ -157,7 +162,7 @@ impl Env for TaskEnv<'_> {
             }
         }
         let state = match self.view {
-            View::TrueState => self.task.targets(self.sim.qpos(), self.sim.qvel()).iter().map(|&v| v as f32).collect(),
+            View::TrueState => self.true_state(),
             View::Encoder { alpha, .. } => {
                 let sp = self.encode()?;
                 let k = sp.len() / if self.repeat >= 2 { 2 } else { 1 };
