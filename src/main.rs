@@ -203,6 +203,10 @@ struct RunCmd {
     /// Run only this stage (its inputs must be up to date).
     #[arg(long, conflicts_with = "until")]
     only: Option<String>,
+    /// Only the sweep's variants with this setting, e.g. `--variant train.seed=1` (repeatable:
+    /// all must hold).
+    #[arg(long = "variant")]
+    variants: Vec<String>,
     /// Print the plan without running anything.
     #[arg(long)]
     dry_run: bool,
@@ -424,6 +428,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 force: r.force,
                 until: r.until,
                 only: r.only,
+                variants: r.variants,
                 dry_run: r.dry_run,
                 quiet: r.quiet || r.json,
             };
@@ -431,21 +436,30 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             if r.json {
                 let v = serde_json::json!({ "experiment": runner.pipeline.experiment, "stages": reports });
                 println!("{}", serde_json::to_string_pretty(&v)?);
+            } else if r.dry_run && runner.pipeline.is_sweep() {
+                print!("{}", runner.matrix_text(&runner.status()));
             }
             Ok(())
         }
         Command::Status { file, root, json } => {
             let runner = Runner::new(&file, &root.resolve())?;
-            let status = runner.status();
             if json {
-                let v: Vec<_> =
-                    status.iter().map(|(s, f)| serde_json::json!({ "stage": s, "status": f.label() })).collect();
+                let p = &runner.pipeline;
+                let v: Vec<_> = p
+                    .runs
+                    .iter()
+                    .zip(runner.status())
+                    .map(|(r, f)| {
+                        let variants: Vec<&str> = r.variants.iter().map(|&v| p.variants[v].label.as_str()).collect();
+                        serde_json::json!({
+                            "stage": r.stage.name(), "run": r.id, "status": f.label(), "variants": variants,
+                            "dir": runner.output_dir(&r.id),
+                        })
+                    })
+                    .collect();
                 println!("{}", serde_json::to_string_pretty(&v)?);
             } else {
-                println!("experiment {} ({})", runner.pipeline.experiment, runner.dir.display());
-                for (s, f) in status {
-                    println!("  {s:<14} {}", f.label());
-                }
+                print!("{}", runner.status_text());
             }
             Ok(())
         }

@@ -194,6 +194,19 @@ impl PipelineFile {
         self.table.contains_key(name)
     }
 
+    /// The line (1-based) where a quoted key (a sweep's `"train.seed" =`) or a section
+    /// (`[sweep]`, `[[sweep.zip]]`) starts, for messages.
+    pub(crate) fn line_of_quoted(&self, key: &str) -> Option<usize> {
+        let starts = [
+            format!("\"{key}\""),
+            format!("'{key}'"),
+            format!("[[sweep.{key}]]"),
+            format!("[sweep.{key}]"),
+            format!("[{key}]"),
+        ];
+        self.text.lines().position(|l| starts.iter().any(|s| l.trim_start().starts_with(s.as_str()))).map(|i| i + 1)
+    }
+
     /// The line (1-based) where a top-level key or section starts, for messages.
     pub(crate) fn line_of(&self, key: &str) -> Option<usize> {
         self.text

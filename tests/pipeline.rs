@@ -314,3 +314,117 @@ fn an_interrupted_training_resumes_from_its_checkpoint() {
     assert!(!tmp.exists());
     assert!(!e.dir().join("train").join(pve::stages::train::CHECKPOINT).exists());
 }
+
+/// `pve run --json` on a sweep: run id -> action.
+fn run_actions(e: &Exp, extra: &[&str]) -> Vec<(String, String)> {
+    let out = e.cmd("run", &[&["--json"], extra].concat()).output().unwrap();
+    assert!(out.status.success(), "pve run failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let runs = v["stages"].as_array().unwrap().iter();
+    runs.map(|s| (s["run"].as_str().unwrap().to_string(), s["action"].as_str().unwrap().to_string())).collect()
+}
+
+fn ran(v: &[(String, String)]) -> Vec<&str> {
+    v.iter().filter(|(_, a)| a == "ran" || a == "would run").map(|(r, _)| r.as_str()).collect()
+}
+
+const SWEEP: &str = "\n[sweep]\n\"train.seed\" = [0, 1]\n\"probe.seed\" = [0, 1]\n";
+
+#[test]
+fn a_sweep_shares_equal_stages_and_reruns_only_new_variants() {
+    let e = Exp::new(&(smoke_text() + SWEEP));
+    let all = run_actions(&e, &[]);
+    // One collect per split serves both training seeds; one training serves both probe seeds.
+    assert_eq!(
+        ran(&all),
+        [
+            "collect_train",
+            "collect_test",
+            "train@train.seed=0",
+            "train@train.seed=1",
+            "encode@train.seed=0",
+            "encode@train.seed=1",
+            "probe@train.seed=0,probe.seed=0",
+            "probe@train.seed=0,probe.seed=1",
+            "probe@train.seed=1,probe.seed=0",
+            "probe@train.seed=1,probe.seed=1",
+            "nfq@train.seed=0",
+            "nfq@train.seed=1",
+            "viz@train.seed=0",
+            "viz@train.seed=1",
+        ]
+    );
+    assert!(ran(&run_actions(&e, &[])).is_empty(), "an unchanged sweep reruns nothing");
+
+    // A variant computes what the same settings compute without a sweep, byte for byte; the
+    // two training seeds differ.
+    let plain = Exp::new(&smoke_text());
+    plain.run(&[]);
+    let read = |dir: PathBuf| std::fs::read(dir.join("metrics.parquet")).unwrap();
+    assert_eq!(read(e.dir().join("probe@train.seed=0,probe.seed=0")), read(plain.dir().join("probe")));
+    assert_ne!(read(e.dir().join("probe@train.seed=1,probe.seed=0")), read(plain.dir().join("probe")));
+    let model = |dir: PathBuf| std::fs::read(dir.join("model.safetensors")).unwrap();
+    assert_eq!(model(e.dir().join("train@train.seed=0")), model(plain.dir().join("train")));
+
+    // A third probe seed adds two probe runs and nothing else; --variant and --only narrow it.
+    e.edit("\"probe.seed\" = [0, 1]", "\"probe.seed\" = [0, 1, 2]");
+    let plan = run_actions(&e, &["--dry-run"]);
+    assert_eq!(ran(&plan), ["probe@train.seed=0,probe.seed=2", "probe@train.seed=1,probe.seed=2"]);
+    let one = run_actions(&e, &["--variant", "train.seed=1", "--only", "probe"]);
+    assert_eq!(ran(&one), ["probe@train.seed=1,probe.seed=2"]);
+    let selected: Vec<&str> = one.iter().filter(|(_, a)| a != "not selected").map(|(r, _)| r.as_str()).collect();
+    assert_eq!(
+        selected,
+        ["probe@train.seed=1,probe.seed=0", "probe@train.seed=1,probe.seed=1", "probe@train.seed=1,probe.seed=2"]
+    );
+    assert_eq!(ran(&run_actions(&e, &["--until", "probe"])), ["probe@train.seed=0,probe.seed=2"]);
+
+    // Status: one row per run, naming the variants that use it.
+    let out = e.cmd("status", &["--json"]).output().unwrap();
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let rows = v.as_array().unwrap();
+    assert_eq!(rows.len(), 16);
+    assert!(rows.iter().all(|r| r["status"] == "up-to-date"));
+    let train1 = rows.iter().find(|r| r["run"] == "train@train.seed=1").unwrap();
+    assert_eq!(train1["variants"].as_array().unwrap().len(), 3);
+    let text = String::from_utf8(e.cmd("status", &[]).output().unwrap().stdout).unwrap();
+    assert!(text.contains("6 variants, 16 stage runs"), "{text}");
+    assert!(text.lines().any(|l| l.trim_start().starts_with("train.seed=1,probe.seed=2  done")), "{text}");
+}
+
+#[test]
+fn a_zip_pairs_its_lists() {
+    let text = smoke_text() + "\n[[sweep.zip]]\n\"train.seed\" = [0, 1]\n\"probe.seed\" = [3, 4]\n";
+    let e = Exp::new(&text);
+    let plan = run_actions(&e, &["--dry-run", "--until", "probe"]);
+    let probes: Vec<&str> = ran(&plan).into_iter().filter(|r| r.starts_with("probe")).collect();
+    assert_eq!(probes, ["probe@train.seed=0,probe.seed=3", "probe@train.seed=1,probe.seed=4"]);
+}
+
+#[test]
+fn bad_sweeps_are_named_with_their_line() {
+    let good = smoke_text();
+    let line = |text: &str, key: &str| text.lines().position(|l| l.starts_with(key)).unwrap() + 1;
+    let check = |sweep: &str, key: &str, what: &str| {
+        let text = format!("{good}\n{sweep}");
+        let err = run_err(&text);
+        let at = format!("(line {})", line(&text, key));
+        assert!(err.contains(what) && err.contains(at.as_str()), "expected '{what}' and '{at}' in:\n{err}");
+    };
+    check("[sweep]\n\"train.sed\" = [0, 1]\n", "\"train.sed\"", "unknown field `sed`");
+    check("[sweep]\n\"train.seed\" = []\n", "\"train.seed\"", "the list is empty");
+    check("[sweep]\n\"train.seed\" = 3\n", "\"train.seed\"", "expected a list");
+    check("[sweep]\n\"experiment.name\" = [\"a\", \"b\"]\n", "\"experiment.name\"", "cannot be swept");
+    check("[sweep]\n\"bogus.seed\" = [1]\n", "\"bogus.seed\"", "no [bogus] section");
+    check("[sweep]\n\"train.seed\" = [\"zero\"]\n", "\"train.seed\"", "invalid type");
+    check(
+        "[[sweep.zip]]\n\"train.seed\" = [0, 1]\n\"probe.seed\" = [0, 1, 2]\n",
+        "\"probe.seed\"",
+        "paired lists must have one length",
+    );
+    let e = Exp::new(&(good.clone() + SWEEP));
+    let out = e.cmd("run", &["--variant", "train.seed=7"]).output().unwrap();
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no variant has these settings"));
+    let out = e.cmd("run", &["--variant", "nfq.seed=0"]).output().unwrap();
+    assert!(String::from_utf8_lossy(&out.stderr).contains("`nfq.seed` is not swept"));
+}

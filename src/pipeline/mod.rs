@@ -1,10 +1,14 @@
-//! A pipeline file (`pipelines/<name>.toml`, format in `schemas/pipeline.md`): one experiment
-//! and the settings of its stages; and running it make-style ([`runner`]).
+//! A pipeline file (`pipelines/<name>.toml`, format in `schemas/pipeline.md`): one experiment,
+//! the settings of its stages and perhaps a sweep over them; planned into the stage runs its
+//! variants need (shared where their resolved inputs are equal) and run make-style
+//! ([`runner`]).
 
+use std::collections::BTreeMap;
 use std::path::Path;
 
 use anyhow::{Context, Result, bail};
 use serde::Deserialize;
+use sha2::{Digest, Sha256};
 
 use crate::stage::{PipelineFile, Stage};
 use crate::stages::REGISTRY;
@@ -14,6 +18,7 @@ pub mod code_identity;
 pub mod data_stages;
 pub mod runner;
 pub mod stamps;
+pub mod sweep;
 
 #[derive(Deserialize)]
 struct ExperimentSection {
@@ -26,10 +31,38 @@ struct Experiment {
     name: String,
 }
 
-/// A loaded, validated pipeline: the experiment and its stages in dependency order.
+/// Top-level sections that are not a stage's.
+const PIPELINE_SECTIONS: &[&str] = &["experiment", "sweep"];
+
+/// A loaded, validated pipeline: its variants and the stage runs they need.
 pub struct Pipeline {
     pub experiment: String,
-    pub stages: Vec<Box<dyn Stage>>,
+    /// The sweep's variants in order; one, with no settings, without a sweep.
+    pub variants: Vec<Variant>,
+    /// Every distinct stage run, in dependency order: variants whose stage has the same
+    /// resolved config and the same input runs share one.
+    pub runs: Vec<StageRun>,
+}
+
+/// One setting of the sweep.
+pub struct Variant {
+    /// `train.seed=1,probe.seed=0` (empty without a sweep).
+    pub label: String,
+    pub settings: sweep::Settings,
+    /// Its stage runs (indices into [`Pipeline::runs`]), in stage order.
+    pub runs: Vec<usize>,
+}
+
+/// One stage as run for one or more variants.
+pub struct StageRun {
+    /// Its output directory under the experiment's: the stage's name, or for a stage that
+    /// differs between variants `<name>@<the settings that set it apart>`.
+    pub id: String,
+    pub stage: Box<dyn Stage>,
+    /// The run each input (by stage name) comes from.
+    pub inputs: BTreeMap<String, usize>,
+    /// The variants (indices) that use it.
+    pub variants: Vec<usize>,
 }
 
 impl Pipeline {
@@ -48,34 +81,158 @@ impl Pipeline {
             "experiment.name = '{name}': expected letters, digits, '-', '_' or '.' (it names a directory)"
         );
         let known: Vec<&str> =
-            std::iter::once("experiment").chain(REGISTRY.iter().flat_map(|(s, _)| s.iter().copied())).collect();
+            PIPELINE_SECTIONS.iter().copied().chain(REGISTRY.iter().flat_map(|(s, _)| s.iter().copied())).collect();
         if let Some(key) = file.table.keys().find(|k| !known.contains(&k.as_str())) {
             let at = file.line_of(key).map_or(String::new(), |l| format!(" (line {l})"));
             bail!("unknown section `{key}`{at}: expected one of {}", known.join(", "));
         }
-        let mut stages: Vec<Box<dyn Stage>> = Vec::new();
-        for (_, build) in REGISTRY {
-            stages.extend(build(&file)?);
-        }
-        for s in &stages {
-            for input in s.inputs() {
-                anyhow::ensure!(
-                    stages.iter().any(|t| t.name() == *input),
-                    "stage {} reads {input}, which this pipeline does not have",
-                    s.name()
-                );
+        // Built from the file as written, so that errors keep its line numbers.
+        let base = build_stages(&file)?;
+        let mut per_variant = Vec::new();
+        for settings in sweep::variants(&file)? {
+            if settings.is_empty() {
+                per_variant.push((settings, build_stages(&file)?));
+                continue;
             }
+            let label = sweep::label(&settings);
+            let stages = build_stages(&sweep::apply(&file, &settings)?)
+                .map_err(sweep::without_snippet)
+                .with_context(|| format!("in sweep variant {label}"))?;
+            anyhow::ensure!(
+                stages.iter().map(|s| s.name()).eq(base.iter().map(|s| s.name())),
+                "sweep variant {label} has other stages than the pipeline without the sweep"
+            );
+            per_variant.push((settings, stages));
         }
-        Ok(Pipeline { experiment: name, stages })
+        Ok(plan(name, per_variant))
     }
 
-    /// The stage called `name`.
+    /// The stage called `name` (of the first variant).
     pub fn stage(&self, name: &str) -> Result<&dyn Stage> {
-        self.stages.iter().find(|s| s.name() == name).map(|s| s.as_ref()).with_context(|| {
-            let names: Vec<_> = self.stages.iter().map(|s| s.name()).collect();
-            format!("unknown stage '{name}': expected one of {}", names.join(", "))
-        })
+        self.variants[0].runs.iter().map(|&r| self.runs[r].stage.as_ref()).find(|s| s.name() == name).with_context(
+            || {
+                let names: Vec<_> = self.stage_names();
+                format!("unknown stage '{name}': expected one of {}", names.join(", "))
+            },
+        )
     }
+
+    /// The stages' names, in order.
+    pub fn stage_names(&self) -> Vec<&str> {
+        self.variants[0].runs.iter().map(|&r| self.runs[r].stage.name()).collect()
+    }
+
+    /// Whether the file sweeps (more than one variant, or any setting).
+    pub fn is_sweep(&self) -> bool {
+        self.variants.len() > 1 || !self.variants[0].settings.is_empty()
+    }
+}
+
+/// Every stage a pipeline file (without a sweep) defines, in dependency order, each input
+/// checked to be one of them.
+fn build_stages(file: &PipelineFile) -> Result<Vec<Box<dyn Stage>>> {
+    let mut stages: Vec<Box<dyn Stage>> = Vec::new();
+    for (_, build) in REGISTRY {
+        stages.extend(build(file)?);
+    }
+    for s in &stages {
+        for input in s.inputs() {
+            anyhow::ensure!(
+                stages.iter().any(|t| t.name() == *input),
+                "stage {} reads {input}, which this pipeline does not have",
+                s.name()
+            );
+        }
+    }
+    Ok(stages)
+}
+
+/// Merges the variants' stages into shared runs: a stage's identity is its name, resolved
+/// config and the identities of its input runs, so a run is shared by exactly the variants
+/// that would compute the same thing.
+fn plan(experiment: String, per_variant: Vec<(sweep::Settings, Vec<Box<dyn Stage>>)>) -> Pipeline {
+    let n_stages = per_variant[0].1.len();
+    let mut identities: Vec<Vec<String>> = vec![Vec::new(); per_variant.len()];
+    for (v, (_, stages)) in per_variant.iter().enumerate() {
+        for stage in stages {
+            let mut h = Sha256::new();
+            h.update(stage.name().as_bytes());
+            h.update([0]);
+            h.update(serde_json::to_string(&stage.config()).expect("a config serialises").as_bytes());
+            for input in stage.inputs() {
+                let i = stages.iter().position(|s| s.name() == *input).expect("inputs were checked");
+                h.update([0]);
+                h.update(identities[v][i].as_bytes());
+            }
+            identities[v].push(format!("{:x}", h.finalize()));
+        }
+    }
+    let mut variants: Vec<Variant> = per_variant
+        .iter()
+        .map(|(settings, _)| Variant { label: sweep::label(settings), settings: settings.clone(), runs: Vec::new() })
+        .collect();
+    let mut stages_of: Vec<Vec<Option<Box<dyn Stage>>>> =
+        per_variant.into_iter().map(|(_, s)| s.into_iter().map(Some).collect()).collect();
+    let mut runs: Vec<StageRun> = Vec::new();
+    for s in 0..n_stages {
+        // The distinct identities of this stage, in variant order.
+        let mut groups: Vec<(String, Vec<usize>)> = Vec::new();
+        for (v, ids) in identities.iter().enumerate() {
+            match groups.iter_mut().find(|(id, _)| *id == ids[s]) {
+                Some((_, members)) => members.push(v),
+                None => groups.push((ids[s].clone(), vec![v])),
+            }
+        }
+        let labels = run_labels(&variants, &groups);
+        for ((identity, members), label) in groups.iter().zip(labels) {
+            let stage = stages_of[members[0]][s].take().expect("each stage is taken once");
+            let name = stage.name().to_string();
+            let id = match label {
+                None => name.clone(),
+                Some(l) if !l.is_empty() => format!("{name}@{l}"),
+                Some(_) => format!("{name}@{}", &identity[..12]),
+            };
+            let v0 = &variants[members[0]];
+            let inputs = stage
+                .inputs()
+                .iter()
+                .map(|input| {
+                    let r = v0.runs.iter().copied().find(|&r| runs[r].stage.name() == *input);
+                    (input.to_string(), r.expect("inputs come first"))
+                })
+                .collect();
+            for &v in members {
+                variants[v].runs.push(runs.len());
+            }
+            runs.push(StageRun { id, stage, inputs, variants: members.clone() });
+        }
+    }
+    Pipeline { experiment, variants, runs }
+}
+
+/// The label of each run of one stage: `None` when all variants share it; otherwise the
+/// settings its variants have in common, restricted to the keys whose values tell the runs
+/// apart (empty where that does not make the labels unique).
+fn run_labels(variants: &[Variant], groups: &[(String, Vec<usize>)]) -> Vec<Option<String>> {
+    if groups.len() == 1 {
+        return vec![None];
+    }
+    let common = |members: &[usize]| -> sweep::Settings {
+        let first = &variants[members[0]].settings;
+        first.iter().filter(|kv| members.iter().all(|&m| variants[m].settings.contains(kv))).cloned().collect()
+    };
+    let commons: Vec<sweep::Settings> = groups.iter().map(|(_, m)| common(m)).collect();
+    let telling = |key: &str| {
+        let values: Vec<Option<&toml::Value>> =
+            commons.iter().map(|c| c.iter().find(|(k, _)| k == key).map(|(_, v)| v)).collect();
+        values.iter().any(|v| *v != values[0])
+    };
+    let labels: Vec<String> = commons
+        .iter()
+        .map(|c| sweep::label(&c.iter().filter(|(k, _)| telling(k)).cloned().collect::<Vec<_>>()))
+        .collect();
+    let unique = labels.iter().all(|l| !l.is_empty() && labels.iter().filter(|m| *m == l).count() == 1);
+    labels.into_iter().map(|l| Some(if unique { l } else { String::new() })).collect()
 }
 
 #[cfg(test)]
@@ -89,11 +246,12 @@ mod tests {
     #[test]
     fn every_registered_stage_in_dependency_order() {
         let p = Pipeline::parse(Path::new("smoke.toml"), smoke()).unwrap();
-        let names: Vec<&str> = p.stages.iter().map(|s| s.name()).collect();
+        let names: Vec<&str> = p.stage_names();
         assert_eq!(names, ["collect_train", "collect_test", "train", "encode", "probe", "nfq", "viz"]);
-        for (i, s) in p.stages.iter().enumerate() {
-            for input in s.inputs() {
-                assert!(names[..i].contains(input), "{} reads {input}, which comes later", s.name());
+        for (i, run) in p.runs.iter().enumerate() {
+            assert_eq!(run.id, run.stage.name(), "without a sweep a run is its stage");
+            for input in run.stage.inputs() {
+                assert!(names[..i].contains(input), "{} reads {input}, which comes later", run.id);
             }
         }
         assert_eq!(p.stage("collect_test").unwrap().key_path("seed"), "collect.test.seed");

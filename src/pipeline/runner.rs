@@ -14,10 +14,10 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use serde::Serialize;
 
-use super::Pipeline;
 use super::stamps::{Freshness, Stamp, changed_keys, fingerprint};
+use super::{Pipeline, StageRun};
 use crate::PVE_VERSION;
-use crate::stage::{self, Ctx, Existing, Resume, Stage, Summary};
+use crate::stage::{self, Ctx, Existing, Resume, Summary};
 
 /// Where outputs go unless `--root` says otherwise.
 pub const ROOT_ENV: &str = "PVE_ROOT";
@@ -34,6 +34,8 @@ pub struct RunOptions {
     pub force: Vec<String>,
     pub until: Option<String>,
     pub only: Option<String>,
+    /// Only the variants with these settings (`key=value`, as in their labels).
+    pub variants: Vec<String>,
     pub dry_run: bool,
     pub quiet: bool,
 }
@@ -41,6 +43,8 @@ pub struct RunOptions {
 #[derive(Clone, Debug, Serialize)]
 pub struct StageReport {
     pub stage: String,
+    /// The run's id (its directory under the experiment's): the stage's name without a sweep.
+    pub run: String,
     /// "ran", "skipped", "would run", "not selected".
     pub action: String,
     pub reason: String,
@@ -55,23 +59,32 @@ impl Runner {
         Ok(Runner { pipeline, dir })
     }
 
-    pub fn output_dir(&self, stage: &str) -> PathBuf {
-        self.dir.join(stage)
+    /// The output directory of a run (by id).
+    pub fn output_dir(&self, id: &str) -> PathBuf {
+        self.dir.join(id)
     }
 
-    fn stamp_path(&self, stage: &str) -> PathBuf {
-        self.dir.join(".stamps").join(format!("{stage}.json"))
+    fn stamp_path(&self, id: &str) -> PathBuf {
+        self.dir.join(".stamps").join(format!("{id}.json"))
     }
 
-    pub fn read_stamp(&self, stage: &str) -> Result<Option<Stamp>> {
-        Stamp::read(&self.stamp_path(stage))
+    pub fn read_stamp(&self, id: &str) -> Result<Option<Stamp>> {
+        Stamp::read(&self.stamp_path(id))
     }
 
-    /// Checks one stage against its stamp, given its inputs' current fingerprints.
-    pub fn freshness(&self, stage: &dyn Stage) -> Freshness {
-        let stamp = match self.read_stamp(stage.name()) {
+    /// The run of `stage` in the first variant (the only one without a sweep).
+    pub fn run_of(&self, stage: &str) -> Result<&StageRun> {
+        self.pipeline.stage(stage)?;
+        let v = &self.pipeline.variants[0];
+        Ok(v.runs.iter().map(|&r| &self.pipeline.runs[r]).find(|r| r.stage.name() == stage).expect("checked"))
+    }
+
+    /// Checks one run against its stamp, given its inputs' current fingerprints.
+    pub fn freshness(&self, run: &StageRun) -> Freshness {
+        let stage = run.stage.as_ref();
+        let stamp = match self.read_stamp(&run.id) {
             Ok(Some(s)) => s,
-            Ok(None) if self.output_dir(stage.name()).exists() => {
+            Ok(None) if self.output_dir(&run.id).exists() => {
                 return Freshness::Stale("no stamp: an earlier run did not finish".into());
             }
             Ok(None) => return Freshness::Missing,
@@ -82,16 +95,16 @@ impl Runner {
             let keys = changed_keys(&|k| stage.key_path(k), &stamp.config, &config);
             return Freshness::Stale(format!("config changed: {keys}"));
         }
-        for input in stage.inputs() {
-            let now = self.read_stamp(input).ok().flatten().map(|s| s.fingerprint);
-            if now.as_ref() != stamp.inputs.get(*input) {
+        for (input, &r) in &run.inputs {
+            let now = self.read_stamp(&self.pipeline.runs[r].id).ok().flatten().map(|s| s.fingerprint);
+            if now.as_ref() != stamp.inputs.get(input) {
                 return Freshness::Stale(format!("input {input} changed"));
             }
         }
         if stamp.code_hash != stage.code_hash() || stamp.pve_version != PVE_VERSION {
             return Freshness::Stale("code changed".into());
         }
-        let out = self.output_dir(stage.name());
+        let out = self.output_dir(&run.id);
         for (file, size) in &stamp.files {
             match std::fs::metadata(out.join(file)) {
                 Ok(m) if m.len() == *size => {}
@@ -102,78 +115,102 @@ impl Runner {
         Freshness::UpToDate
     }
 
-    /// Status of every stage, in order; a stage whose input will rerun is stale too.
-    pub fn status(&self) -> Vec<(&str, Freshness)> {
-        let mut out: Vec<(&str, Freshness)> = Vec::new();
-        for stage in &self.pipeline.stages {
-            let mut f = self.freshness(stage.as_ref());
+    /// Status of every run, in order; a run whose input will rerun is stale too.
+    pub fn status(&self) -> Vec<Freshness> {
+        let mut out: Vec<Freshness> = Vec::new();
+        for run in &self.pipeline.runs {
+            let mut f = self.freshness(run);
             if f == Freshness::UpToDate {
-                let rerun = out.iter().find(|(s, f)| stage.inputs().contains(s) && *f != Freshness::UpToDate);
-                if let Some((up, _)) = rerun {
-                    f = Freshness::Stale(format!("input {up} will rerun"));
+                if let Some((input, _)) = run.inputs.iter().find(|(_, r)| out[**r] != Freshness::UpToDate) {
+                    f = Freshness::Stale(format!("input {input} will rerun"));
                 }
             }
-            out.push((stage.name(), f));
+            out.push(f);
         }
         out
     }
 
-    /// The stages `until` needs (itself included).
-    fn needed(&self, until: &str) -> Result<Vec<&str>> {
-        let mut out = vec![self.pipeline.stage(until)?.name()];
-        let mut i = 0;
-        while i < out.len() {
-            out.extend(self.pipeline.stage(out[i])?.inputs().iter().copied());
-            i += 1;
-        }
-        Ok(out)
-    }
-
-    pub fn run(&self, opts: &RunOptions) -> Result<Vec<StageReport>> {
+    /// Which runs the options select: those of the chosen variants, then of `--only`'s stage,
+    /// or of `--until`'s stage and what it needs.
+    fn selection(&self, opts: &RunOptions) -> Result<Vec<bool>> {
         for name in opts.force.iter().chain(&opts.until).chain(&opts.only) {
             self.pipeline.stage(name)?;
         }
+        let p = &self.pipeline;
+        let mut chosen = vec![false; p.runs.len()];
+        let variants = self.variants_matching(&opts.variants)?;
+        for v in variants {
+            let roots: Vec<usize> = match (&opts.only, &opts.until) {
+                (Some(s), _) | (None, Some(s)) => {
+                    p.variants[v].runs.iter().copied().filter(|&r| p.runs[r].stage.name() == s).collect()
+                }
+                (None, None) => p.variants[v].runs.clone(),
+            };
+            let mut stack = roots;
+            while let Some(r) = stack.pop() {
+                if !chosen[r] {
+                    chosen[r] = true;
+                    if opts.only.is_none() {
+                        stack.extend(p.runs[r].inputs.values().copied());
+                    }
+                }
+            }
+        }
+        Ok(chosen)
+    }
+
+    /// The variants (indices) whose settings include every `key=value` of `filters`.
+    pub fn variants_matching(&self, filters: &[String]) -> Result<Vec<usize>> {
+        let p = &self.pipeline;
+        let mut keep: Vec<usize> = (0..p.variants.len()).collect();
+        for f in filters {
+            let (key, value) = f.split_once('=').with_context(|| format!("--variant {f}: expected key=value"))?;
+            let known = p.variants.iter().any(|v| v.settings.iter().any(|(k, _)| k == key));
+            anyhow::ensure!(known, "--variant {f}: `{key}` is not swept in this pipeline");
+            keep.retain(|&v| p.variants[v].settings.iter().any(|(k, x)| k == key && super::sweep::show(x) == value));
+        }
+        anyhow::ensure!(!keep.is_empty(), "--variant {}: no variant has these settings", filters.join(" "));
+        Ok(keep)
+    }
+
+    pub fn run(&self, opts: &RunOptions) -> Result<Vec<StageReport>> {
+        let selected = self.selection(opts)?;
         std::fs::create_dir_all(&self.dir).with_context(|| format!("cannot create {}", self.dir.display()))?;
         let _lock = self.lock()?;
-        let needed = opts.until.as_deref().map(|u| self.needed(u)).transpose()?;
-        let selected = |s: &str| match (&opts.only, &needed) {
-            (Some(only), _) => s == only,
-            (None, Some(needed)) => needed.contains(&s),
-            (None, None) => true,
-        };
+        // With --only nothing upstream runs: its inputs must be up to date, staleness
+        // propagated from further up included (what `pve status` reports).
+        let status = if opts.only.is_some() { self.status() } else { Vec::new() };
         let mut reports = Vec::new();
-        let mut reran: Vec<&str> = Vec::new();
-        for stage in &self.pipeline.stages {
-            let stage = stage.as_ref();
+        let mut reran = vec![false; self.pipeline.runs.len()];
+        for (i, run) in self.pipeline.runs.iter().enumerate() {
+            let stage = run.stage.as_ref();
             let report = |action: &str, reason: String, seconds: f64, summary: String| StageReport {
                 stage: stage.name().into(),
+                run: run.id.clone(),
                 action: action.into(),
                 reason,
                 seconds,
                 summary,
             };
-            if !selected(stage.name()) {
+            if !selected[i] {
                 reports.push(report("not selected", String::new(), 0.0, String::new()));
                 continue;
             }
-            // With --only nothing upstream runs: its inputs must be up to date, staleness
-            // propagated from further up included (what `pve status` reports).
-            let status = if opts.only.is_some() { self.status() } else { Vec::new() };
-            for input in stage.inputs() {
-                let fresh = match status.iter().find(|(s, _)| s == input) {
-                    Some((_, f)) => f.clone(),
-                    None => self.freshness(self.pipeline.stage(input)?),
-                };
-                if (!opts.dry_run || opts.only.is_some()) && fresh != Freshness::UpToDate {
-                    bail!(
-                        "stage {} needs {input}, which is not up to date: run it first (or drop --only)",
-                        stage.name()
-                    );
+            if opts.only.is_some() {
+                for (input, &r) in &run.inputs {
+                    if status[r] != Freshness::UpToDate {
+                        let id = &self.pipeline.runs[r].id;
+                        let which = if id == input { String::new() } else { format!(" ({id})") };
+                        bail!(
+                            "stage {} needs {input}{which}, which is not up to date: run it first (or drop --only)",
+                            run.id
+                        );
+                    }
                 }
             }
-            let mut fresh = self.freshness(stage);
+            let mut fresh = self.freshness(run);
             if opts.dry_run && fresh == Freshness::UpToDate {
-                if let Some(up) = stage.inputs().iter().find(|s| reran.contains(s)) {
+                if let Some((up, _)) = run.inputs.iter().find(|(_, r)| reran[**r]) {
                     fresh = Freshness::Stale(format!("input {up} will rerun"));
                 }
             }
@@ -181,7 +218,7 @@ impl Runner {
             let reason = match (&fresh, forced) {
                 (_, true) => "forced".to_string(),
                 (Freshness::UpToDate, false) => {
-                    let s = self.read_stamp(stage.name())?.map(|s| s.summary).unwrap_or_default();
+                    let s = self.read_stamp(&run.id)?.map(|s| s.summary).unwrap_or_default();
                     let r = report("skipped", "up-to-date".into(), 0.0, s);
                     self.print(opts, &r);
                     reports.push(r);
@@ -193,19 +230,18 @@ impl Runner {
                 let r = report("would run", reason, 0.0, String::new());
                 self.print(opts, &r);
                 reports.push(r);
-                reran.push(stage.name());
+                reran[i] = true;
                 continue;
             }
             let t = Instant::now();
-            let summary =
-                self.execute(stage, forced, opts).with_context(|| format!("stage {} failed", stage.name()))?;
+            let summary = self.execute(run, forced, opts).with_context(|| format!("stage {} failed", run.id))?;
             if let (false, Some(detail)) = (opts.quiet, &summary.report) {
                 println!("{detail}");
             }
             let r = report("ran", reason, t.elapsed().as_secs_f64(), summary.line);
             self.print(opts, &r);
             reports.push(r);
-            reran.push(stage.name());
+            reran[i] = true;
         }
         Ok(reports)
     }
@@ -216,24 +252,27 @@ impl Runner {
         }
         let time = if r.action == "ran" { format!("{:.1} s", r.seconds) } else { String::new() };
         let why = if r.action == "skipped" { String::new() } else { format!("[{}] ", r.reason) };
-        println!("{:<14} {:<9} {:>8}  {why}{}", r.stage, r.action, time, r.summary);
+        let width = self.pipeline.runs.iter().map(|r| r.id.len()).max().unwrap_or(0).max(14);
+        println!("{:<width$} {:<9} {:>8}  {why}{}", r.run, r.action, time, r.summary);
     }
 
-    /// Runs one stage through [`stage::commit`], then writes its stamp.
-    fn execute(&self, stage: &dyn Stage, forced: bool, opts: &RunOptions) -> Result<Summary> {
+    /// Runs one stage run through [`stage::commit`], then writes its stamp.
+    fn execute(&self, run: &StageRun, forced: bool, opts: &RunOptions) -> Result<Summary> {
         let start = Instant::now();
-        let stamp_path = self.stamp_path(stage.name());
+        let stage = run.stage.as_ref();
+        let stamp_path = self.stamp_path(&run.id);
         if stamp_path.exists() {
             std::fs::remove_file(&stamp_path)?;
         }
         let mut inputs = BTreeMap::new();
         let mut fingerprints = BTreeMap::new();
-        for input in stage.inputs() {
-            let stamp = self.read_stamp(input)?.context("input stamp vanished")?;
-            inputs.insert(input.to_string(), self.output_dir(input));
-            fingerprints.insert(input.to_string(), stamp.fingerprint);
+        for (input, &r) in &run.inputs {
+            let id = &self.pipeline.runs[r].id;
+            let stamp = self.read_stamp(id)?.with_context(|| format!("the stamp of input {id} vanished"))?;
+            inputs.insert(input.clone(), self.output_dir(id));
+            fingerprints.insert(input.clone(), stamp.fingerprint);
         }
-        let out = self.output_dir(stage.name());
+        let out = self.output_dir(&run.id);
         // An interrupted training resumes from its checkpoint when config, code and inputs are
         // the same (and the stage is not forced).
         let resume = if forced { Resume::Never } else { Resume::Auto };
@@ -249,7 +288,7 @@ impl Runner {
         let summary = stage::commit(stage, ctx, Existing::Replace, resume)?;
         let (files, fingerprint) = fingerprint(&out, stage.fingerprint_skips())?;
         let stamp = Stamp {
-            stage: stage.name().into(),
+            stage: run.id.clone(),
             config: stage.config(),
             inputs: fingerprints,
             code_hash: stage.code_hash().into(),
@@ -261,6 +300,57 @@ impl Runner {
         };
         stamp.write(&stamp_path)?;
         Ok(summary)
+    }
+
+    /// The status table: every run, then (for a sweep) the matrix of variants against the
+    /// stages that differ between them.
+    pub fn status_text(&self) -> String {
+        let p = &self.pipeline;
+        let status = self.status();
+        let mut out = format!("experiment {} ({})", p.experiment, self.dir.display());
+        if p.is_sweep() {
+            out += &format!(": {} variants, {} stage runs", p.variants.len(), p.runs.len());
+        }
+        out.push('\n');
+        let width = p.runs.iter().map(|r| r.id.len()).max().unwrap_or(0).max(14);
+        for (run, f) in p.runs.iter().zip(&status) {
+            out += &format!("  {:<width$} {}\n", run.id, f.label());
+        }
+        out + &self.matrix_text(&status)
+    }
+
+    /// For a sweep: the variants against the stages that differ between them, with each run's
+    /// status; empty otherwise.
+    pub fn matrix_text(&self, status: &[Freshness]) -> String {
+        let p = &self.pipeline;
+        let mut out = String::new();
+        if p.is_sweep() {
+            let swept: Vec<&str> = p
+                .stage_names()
+                .into_iter()
+                .filter(|s| p.runs.iter().filter(|r| r.stage.name() == *s).count() > 1)
+                .collect();
+            let lw = p.variants.iter().map(|v| v.label.len()).max().unwrap_or(0).max(7);
+            out += &format!("\n  {:<lw$}", "variant");
+            for s in &swept {
+                out += &format!("  {s:<10}");
+            }
+            out = out.trim_end().to_string() + "\n";
+            for v in &p.variants {
+                out += &format!("  {:<lw$}", v.label);
+                for s in &swept {
+                    let r = v.runs.iter().copied().find(|&r| p.runs[r].stage.name() == *s).expect("every stage");
+                    let word = match &status[r] {
+                        Freshness::UpToDate => "done",
+                        Freshness::Missing => "missing",
+                        Freshness::Stale(_) => "stale",
+                    };
+                    out += &format!("  {word:<10}");
+                }
+                out = out.trim_end().to_string() + "\n";
+            }
+        }
+        out
     }
 
     /// One `pve run` per experiment at a time: a second one refuses instead of racing.
