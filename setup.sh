@@ -82,6 +82,10 @@ need_python_readers() {
   fi
 }
 
+# The Slurm executor's test starts a private single-node cluster (tests/slurm/start.sh).
+need_slurm() {
+  APT_PACKAGES="slurm-wlm munge" need_apt
+}
 deps() {
   need_apt
   need_mujoco
@@ -97,6 +101,7 @@ case "$cmd" in
     ;;
   test)
     deps
+    need_slurm
     need_python_readers
     PVE_PYTHON="$ROOT/.venv/bin/python" cargo test --release --locked
     ;;

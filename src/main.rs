@@ -157,6 +157,21 @@ enum Command {
     },
     /// Run a pipeline make-style: only stages whose config, inputs or code changed.
     Run(RunCmd),
+    /// One table across a pipeline's variants: mean, standard error and range over seeds,
+    /// ratios to the paper's Table 1 and paired comparisons, into <root>/<experiment>/report/.
+    Report {
+        /// The pipeline file (its train, probe and nfq runs must be up to date).
+        file: PathBuf,
+        #[command(flatten)]
+        root: RootArg,
+        /// Only the variants with this setting (repeatable: all must hold), e.g. those whose
+        /// runs are done.
+        #[arg(long = "variant")]
+        variants: Vec<String>,
+        /// Do not print the report.
+        #[arg(long)]
+        quiet: bool,
+    },
     /// Show each stage of a pipeline as up-to-date, stale (and why) or missing.
     Status {
         /// The pipeline file, e.g. pipelines/quick.toml.
@@ -203,6 +218,22 @@ struct RunCmd {
     /// Run only this stage (its inputs must be up to date).
     #[arg(long, conflicts_with = "until")]
     only: Option<String>,
+    /// Where stages run: here, one after another, or as Slurm jobs (sbatch, with
+    /// --dependency=afterok on their inputs' jobs; resources from the file's [slurm]).
+    #[arg(long, value_enum, default_value_t = Executor::Local)]
+    executor: Executor,
+    /// Run exactly this stage run (by its id, as `pve status` lists it): what a Slurm job runs.
+    #[arg(long, hide = true, conflicts_with_all = ["until", "only", "executor"])]
+    run: Option<String>,
+    /// With --run on a collect: collect only shard K/N into its work directory.
+    #[arg(long, hide = true, requires = "run")]
+    shard: Option<pve::stages::collect::Shard>,
+    /// With --run on a collect: move the completed shards into place and stamp the run.
+    #[arg(long, hide = true, requires = "run")]
+    finish_shards: bool,
+    /// With --run: run it even if it is up to date.
+    #[arg(long, hide = true, requires = "run")]
+    force_run: bool,
     /// Only the sweep's variants with this setting, e.g. `--variant train.seed=1` (repeatable:
     /// all must hold).
     #[arg(long = "variant")]
@@ -216,6 +247,12 @@ struct RunCmd {
     /// Print a machine-readable summary (JSON) at the end.
     #[arg(long)]
     json: bool,
+}
+
+#[derive(Clone, Copy, PartialEq, clap::ValueEnum)]
+enum Executor {
+    Local,
+    Slurm,
 }
 
 #[derive(Args)]
@@ -432,7 +469,15 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 dry_run: r.dry_run,
                 quiet: r.quiet || r.json,
             };
-            let reports = runner.run(&opts)?;
+            let reports = if let Some(id) = &r.run {
+                vec![runner.run_one(id, r.shard, r.finish_shards, r.force_run, &opts)?]
+            } else if r.executor == Executor::Slurm {
+                let root = r.root.resolve();
+                std::fs::create_dir_all(&root)?;
+                runner.submit(&opts, &r.file, &root)?
+            } else {
+                runner.run(&opts)?
+            };
             if r.json {
                 let v = serde_json::json!({ "experiment": runner.pipeline.experiment, "stages": reports });
                 println!("{}", serde_json::to_string_pretty(&v)?);
@@ -441,10 +486,27 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             Ok(())
         }
+        Command::Report { file, root, variants, quiet } => {
+            let mut runner = Runner::new(&file, &root.resolve())?;
+            if !variants.is_empty() {
+                let keep = runner.variants_matching(&variants)?;
+                runner.pipeline.restrict(&keep);
+            }
+            let runner = runner.with_report()?;
+            let opts = RunOptions { only: Some("report".into()), quiet, ..Default::default() };
+            let reports = runner.run(&opts)?;
+            let dir = runner.output_dir("report");
+            if !quiet && reports.iter().any(|r| r.run == "report" && r.action == "skipped") {
+                print!("{}", std::fs::read_to_string(dir.join(pve::stages::report::MARKDOWN))?);
+            }
+            println!("report: {}", dir.display());
+            Ok(())
+        }
         Command::Status { file, root, json } => {
             let runner = Runner::new(&file, &root.resolve())?;
             if json {
                 let p = &runner.pipeline;
+                let jobs = runner.jobs()?;
                 let v: Vec<_> = p
                     .runs
                     .iter()
@@ -453,7 +515,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                         let variants: Vec<&str> = r.variants.iter().map(|&v| p.variants[v].label.as_str()).collect();
                         serde_json::json!({
                             "stage": r.stage.name(), "run": r.id, "status": f.label(), "variants": variants,
-                            "dir": runner.output_dir(&r.id),
+                            "dir": runner.output_dir(&r.id), "job": jobs.get(&r.id),
                         })
                     })
                     .collect();
@@ -502,6 +564,7 @@ fn one_stage(
         resume: false,
         progress: std::io::stderr().is_terminal(),
         workers: workers.unwrap_or_else(stages::default_workers),
+        variants: Vec::new(),
     };
     let s = stages::commit(stage, ctx, Existing::Refuse, resume)?;
     println!("{}: {} -> {}", stage.name(), s.line, out.display());

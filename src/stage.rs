@@ -42,6 +42,12 @@ pub trait Stage: Send + Sync {
     fn writes_in_place(&self) -> bool {
         false
     }
+    /// For a stage that reads the runs of every variant of a sweep (the report): the stages
+    /// whose runs it reads. It runs once per pipeline, its [`Ctx::inputs`] keyed by run id and
+    /// its [`Ctx::variants`] saying which run is whose.
+    fn gathers(&self) -> Vec<&str> {
+        Vec::new()
+    }
     /// Runs the stage, writing into `ctx.out`.
     fn run(&self, ctx: &Ctx) -> Result<Summary>;
 }
@@ -62,6 +68,19 @@ pub struct Ctx {
     pub progress: bool,
     /// Worker threads for stages that render (collect, nfq).
     pub workers: usize,
+    /// The pipeline's variants (for a stage that [gathers](Stage::gathers); empty otherwise).
+    pub variants: Vec<VariantInfo>,
+}
+
+/// What a gathering stage knows of one variant of a sweep.
+#[derive(Clone, Debug, Default)]
+pub struct VariantInfo {
+    /// `train.seed=1,probe.seed=0` (empty without a sweep).
+    pub label: String,
+    /// Its settings: dotted key and value, as a label shows it.
+    pub settings: Vec<(String, String)>,
+    /// Its runs' ids by stage name (keys of [`Ctx::inputs`] for the gathered stages).
+    pub runs: BTreeMap<String, String>,
 }
 
 impl Ctx {
@@ -194,19 +213,6 @@ impl PipelineFile {
         self.table.contains_key(name)
     }
 
-    /// The line (1-based) where a quoted key (a sweep's `"train.seed" =`) or a section
-    /// (`[sweep]`, `[[sweep.zip]]`) starts, for messages.
-    pub(crate) fn line_of_quoted(&self, key: &str) -> Option<usize> {
-        let starts = [
-            format!("\"{key}\""),
-            format!("'{key}'"),
-            format!("[[sweep.{key}]]"),
-            format!("[sweep.{key}]"),
-            format!("[{key}]"),
-        ];
-        self.text.lines().position(|l| starts.iter().any(|s| l.trim_start().starts_with(s.as_str()))).map(|i| i + 1)
-    }
-
     /// The line (1-based) where a top-level key or section starts, for messages.
     pub(crate) fn line_of(&self, key: &str) -> Option<usize> {
         self.text
@@ -261,6 +267,7 @@ mod tests {
             resume: false,
             progress: false,
             workers: 1,
+            variants: Vec::new(),
         }
     }
 

@@ -69,6 +69,7 @@ fn build_rs_hashed_every_stage_as_this_test_does() {
             "stages::import",
             "stages::nfq",
             "stages::probe",
+            "stages::report",
             "stages::train",
             "stages::viz"
         ]

@@ -271,6 +271,7 @@ fn shipped_pipelines_parse() {
             "pendulum",
             "pendulum-auto",
             "pendulum-ros2",
+            "pendulum-seeds",
             "quick",
             "smoke"
         ]
@@ -427,4 +428,85 @@ fn bad_sweeps_are_named_with_their_line() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("no variant has these settings"));
     let out = e.cmd("run", &["--variant", "nfq.seed=0"]).output().unwrap();
     assert!(String::from_utf8_lossy(&out.stderr).contains("`nfq.seed` is not swept"));
+}
+
+#[test]
+fn the_report_aggregates_every_variant_over_seeds() {
+    use polars::prelude::*;
+    let sweep = "\n[sweep]\n\"train.seed\" = [0, 1]\n\"probe.seed\" = [0, 1]\n\"probe.hidden\" = [32, 16]\n\n[report]\nstages = [\"train\", \"probe\"]\n";
+    let e = Exp::new(&(smoke_text() + sweep));
+    // Before the runs exist the report names what it is missing.
+    let out = Command::new(BIN).arg("report").arg(&e.file).arg("--root").arg(&e.root).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("stage report needs probe@") && err.contains("not up to date"),
+        "{err}"
+    );
+    let all = run_actions(&e, &[]);
+    assert_eq!(all.last().unwrap(), &("report".to_string(), "ran".to_string()));
+
+    let read = |path: PathBuf| ParquetReader::new(std::fs::File::open(path).unwrap()).finish().unwrap();
+    let table = read(e.dir().join("report/report.parquet"));
+    let row = table
+        .lazy()
+        .filter(
+            col("setting")
+                .eq(lit("probe.hidden=16"))
+                .and(col("encoder").eq(lit("trained")))
+                .and(col("target").eq(lit("sin_theta"))),
+        )
+        .collect()
+        .unwrap();
+    assert_eq!(row.height(), 1, "{row}");
+    let get = |c: &str| row.column(c).unwrap().cast(&DataType::Float64).unwrap().f64().unwrap().get(0).unwrap();
+    // The same figures from the four runs' own metrics files.
+    let mut values = Vec::new();
+    for t in 0..2 {
+        for p in 0..2 {
+            let m = read(e.dir().join(format!("probe@train.seed={t},probe.seed={p},probe.hidden=16/metrics.parquet")));
+            let m = m
+                .lazy()
+                .filter(col("encoder").eq(lit("trained")).and(col("target").eq(lit("sin_theta"))))
+                .filter(col("metric").eq(lit("test_mse")))
+                .collect()
+                .unwrap();
+            values.push(m.column("value").unwrap().f64().unwrap().get(0).unwrap());
+        }
+    }
+    let mean = values.iter().sum::<f64>() / 4.0;
+    let sd = (values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / 3.0).sqrt();
+    assert_eq!(get("n"), 4.0);
+    assert!((get("mean") - mean).abs() < 1e-12 && (get("stderr") - sd / 2.0).abs() < 1e-12);
+    assert_eq!(get("min"), values.iter().copied().fold(f64::INFINITY, f64::min));
+    assert_eq!(get("paper"), 0.0002);
+    assert!((get("ratio") - mean / 0.0002).abs() < 1e-6);
+
+    // hidden 16 against 32, paired on the four seed pairs (trainings are shared: no pair).
+    let pairs = read(e.dir().join("report/pairs.parquet"));
+    let keys = pairs.column("key").unwrap().str().unwrap();
+    assert!(keys.iter().all(|k| k == Some("probe.hidden")));
+    let n = pairs.column("pairs").unwrap().u32().unwrap();
+    assert!(n.iter().all(|v| v == Some(4)), "{pairs}");
+    let metrics: Vec<Option<&str>> = pairs.column("metric").unwrap().str().unwrap().iter().collect();
+    assert!(!metrics.contains(&Some("train_steps")));
+    let md = std::fs::read_to_string(e.dir().join("report/report.md")).unwrap();
+    assert!(
+        md.contains("| sin_theta |") && md.contains("## Training") && md.contains("probe.hidden: 16 vs 32"),
+        "{md}"
+    );
+    assert!(e.dir().join("report/ratios.png").exists());
+
+    // A report over some variants only: another set of inputs, so it reruns.
+    let out = Command::new(BIN)
+        .arg("report")
+        .arg(&e.file)
+        .arg("--root")
+        .arg(&e.root)
+        .args(["--variant", "train.seed=1", "--quiet"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let table = read(e.dir().join("report/report.parquet"));
+    let n = table.column("n").unwrap().u32().unwrap();
+    assert!(n.iter().all(|v| v.is_some_and(|v| v <= 2)), "{table}");
 }

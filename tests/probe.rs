@@ -64,11 +64,11 @@ fn gtc_and_knn_mse_match_hand_computed_values() {
 
     // k = 1 nearest neighbours in s: 0 -> 1 (d 1), 1 -> 0 (d 1), 2 -> 0 (d 2), 3 -> 2 (d sqrt 10).
     // Squared true-state distances: (0-1)^2, (1-0)^2, (4-0)^2, (9-4)^2 = 1, 1, 16, 25.
-    assert!((probe::knn_mse(&s, 2, &y, 1, 1) - (1.0 + 1.0 + 16.0 + 25.0) / 4.0).abs() < 1e-12);
+    assert!((probe::knn_mse(&s, 2, &y, 1, 1).unwrap() - (1.0 + 1.0 + 16.0 + 25.0) / 4.0).abs() < 1e-12);
     // k = 2: 0 -> {1, 2}: 1 + 16; 1 -> {0, 2} (d 1, sqrt 5): 1 + 9; 2 -> {0, 1} (d 2, sqrt 5): 16 + 9;
     // 3 -> {2, 1} (d sqrt 10, sqrt 13): 25 + 64.
     let want = ((1.0 + 16.0) / 2.0 + (1.0 + 9.0) / 2.0 + (16.0 + 9.0) / 2.0 + (25.0 + 64.0) / 2.0) / 4.0;
-    assert!((probe::knn_mse(&s, 2, &y, 1, 2) - want).abs() < 1e-12);
+    assert!((probe::knn_mse(&s, 2, &y, 1, 2).unwrap() - want).abs() < 1e-12);
 }
 
 #[test]
@@ -181,4 +181,28 @@ fn probe_steps_count_adam_steps() {
     );
     assert!(many < few / 2.0, "100 epochs {many} vs 20 steps {few}");
     assert!(ProbeConfig { steps: Some(0), ..cfg }.validate().is_err());
+}
+
+#[test]
+fn knn_mse_through_the_kd_tree_equals_brute_force() {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+    let (n, ds, dy, k) = (600, 10, 3, 5);
+    let s: Vec<f64> = (0..n * ds).map(|_| rng.random::<f64>()).collect();
+    let y: Vec<f64> = (0..n * dy).map(|_| rng.random::<f64>()).collect();
+    let mut want = 0.0;
+    for i in 0..n {
+        let mut d: Vec<(f64, usize)> = (0..n)
+            .filter(|&j| j != i)
+            .map(|j| ((0..ds).map(|c| (s[i * ds + c] - s[j * ds + c]).powi(2)).sum(), j))
+            .collect();
+        d.sort_by(|a, b| a.0.total_cmp(&b.0));
+        for &(_, j) in &d[..k] {
+            want += (0..dy).map(|c| (y[i * dy + c] - y[j * dy + c]).powi(2)).sum::<f64>() / k as f64;
+        }
+    }
+    want /= n as f64;
+    let got = probe::knn_mse(&s, ds, &y, dy, k).unwrap();
+    assert!((got - want).abs() < 1e-12, "{got} vs {want}");
+    let err = probe::knn_mse(&vec![0.0; 33 * 4], 33, &[0.0; 4], 1, 1).unwrap_err().to_string();
+    assert!(err.contains("33 dimensions"), "{err}");
 }

@@ -29,7 +29,7 @@ pub fn inspect(path: &Path) -> Result<String> {
         (info, eps, 1)
     };
     header(&mut out, path, &info, &episodes, files);
-    ranges(&mut out, &info, &episodes);
+    ranges(&mut out, &info, &episodes)?;
     Ok(out)
 }
 
@@ -62,20 +62,37 @@ fn header(out: &mut String, path: &Path, info: &FileInfo, eps: &[Episode], files
     );
 }
 
-fn ranges(out: &mut String, info: &FileInfo, eps: &[Episode]) {
-    let _ = writeln!(out, "  {:<14} {:>10} {:>10} {:>10} {:>10}", "value", "min", "mean", "max", "std");
-    let mut row = |name: &str, values: &mut dyn Iterator<Item = f64>| {
-        let m = crate::stats::Moments::of(values);
-        let _ = writeln!(out, "  {name:<14} {:>10.4} {:>10.4} {:>10.4} {:>10.4}", m.min, m.mean(), m.max, m.std());
-    };
-    row("reward", &mut eps.iter().flat_map(|e| e.rewards.iter().copied()));
+/// Min, mean, max and std of every recorded value: rewards, actions and true-state targets as
+/// one polars table aggregated per column; the pixels, too many to hold as f64s, streamed.
+fn ranges(out: &mut String, info: &FileInfo, eps: &[Episode]) -> Result<()> {
+    use polars::prelude::*;
+    let mut columns =
+        vec![Column::new("reward".into(), eps.iter().flat_map(|e| e.rewards.iter().copied()).collect::<Vec<f64>>())];
     for d in 0..info.task.action_dim {
-        row(&format!("action[{d}]"), &mut eps.iter().flat_map(|e| (0..e.steps).map(move |t| e.action(t)[d])));
+        let v: Vec<f64> = eps.iter().flat_map(|e| (0..e.steps).map(move |t| e.action(t)[d])).collect();
+        columns.push(Column::new(format!("action[{d}]").into(), v));
     }
     for (i, name) in info.task.targets.iter().enumerate() {
-        row(name, &mut eps.iter().flat_map(|e| (0..e.steps).map(move |t| e.target(t)[i])));
+        let v: Vec<f64> = eps.iter().flat_map(|e| (0..e.steps).map(move |t| e.target(t)[i])).collect();
+        columns.push(Column::new(name.as_str().into(), v));
     }
-    row("pixel", &mut eps.iter().flat_map(|e| e.images.iter().map(|&p| p as f64)));
+    let names: Vec<String> = columns.iter().map(|c| c.name().to_string()).collect();
+    let stat = |f: fn(Expr) -> Expr| -> Result<Vec<f64>> {
+        let row = DataFrame::new_infer_height(columns.clone())?.lazy().select([f(all().as_expr())]).collect()?;
+        let mut v = Vec::new();
+        for c in row.columns() {
+            v.push(c.cast(&DataType::Float64)?.f64()?.get(0).unwrap_or(f64::NAN));
+        }
+        Ok(v)
+    };
+    let (min, mean, max, std) = (stat(|e| e.min())?, stat(|e| e.mean())?, stat(|e| e.max())?, stat(|e| e.std(0))?);
+    let _ = writeln!(out, "  {:<14} {:>10} {:>10} {:>10} {:>10}", "value", "min", "mean", "max", "std");
+    for (i, name) in names.iter().enumerate() {
+        let _ = writeln!(out, "  {name:<14} {:>10.4} {:>10.4} {:>10.4} {:>10.4}", min[i], mean[i], max[i], std[i]);
+    }
+    let m = crate::stats::Moments::of(eps.iter().flat_map(|e| e.images.iter().map(|&p| p as f64)));
+    let _ = writeln!(out, "  {:<14} {:>10.4} {:>10.4} {:>10.4} {:>10.4}", "pixel", m.min, m.mean(), m.max, m.std());
+    Ok(())
 }
 
 /// A contact sheet: one row per episode (the first `rows`), one column per step, as a PNG, so

@@ -219,6 +219,72 @@ pub fn scatter(
     })
 }
 
+/// A named series of points over categories: (category index, value, error half-width).
+pub struct Bars {
+    pub name: String,
+    pub points: Vec<(usize, f64, f64)>,
+}
+
+/// Values per category with error bars, the series side by side within a category, and a
+/// dashed reference line at `level` (e.g. 1 for a ratio).
+pub fn error_bars(
+    path: &Path,
+    title: &str,
+    categories: &[String],
+    y_desc: &str,
+    series: &[Bars],
+    level: f64,
+) -> Result<()> {
+    let (_, y1) = range(path, series.iter().flat_map(|b| b.points.iter().map(|p| p.1 + p.2)).chain([level]))?;
+    let n = categories.len() as f64;
+    let width = 0.6 / series.len().max(1) as f64;
+    let x = move |s: usize, c: usize| c as f64 - 0.3 + width * (s as f64 + 0.5);
+    render(path, |root| {
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 22))
+            .margin(15)
+            .x_label_area_size(40)
+            .y_label_area_size(60)
+            .build_cartesian_2d(-0.5..n - 0.5, 0.0..y1)
+            .map_err(err)?;
+        let names = categories.to_vec();
+        chart
+            .configure_mesh()
+            .disable_x_mesh()
+            .x_labels(categories.len() * 2 + 1)
+            .x_label_formatter(&|v| {
+                let i = v.round();
+                if (v - i).abs() < 1e-6 && i >= 0.0 {
+                    names.get(i as usize).cloned().unwrap_or_default()
+                } else {
+                    String::new()
+                }
+            })
+            .y_desc(y_desc)
+            .draw()
+            .map_err(err)?;
+        chart
+            .draw_series(DashedLineSeries::new([(-0.5, level), (n - 0.5, level)], 6, 4, BLACK.stroke_width(1)))
+            .map_err(err)?;
+        for (s, b) in series.iter().enumerate() {
+            let c = PALETTE[s % PALETTE.len()];
+            let pts: Vec<&(usize, f64, f64)> = b.points.iter().filter(|p| p.1.is_finite()).collect();
+            chart
+                .draw_series(
+                    pts.iter().map(|&&(ci, v, e)| {
+                        ErrorBar::new_vertical(x(s, ci), (v - e).max(0.0), v, v + e, c.filled(), 8)
+                    }),
+                )
+                .map_err(err)?
+                .label(b.name.as_str())
+                .legend(move |(x, y)| Circle::new((x + 10, y), 4, c.filled()));
+            chart.draw_series(pts.iter().map(|&&(ci, v, _)| Circle::new((x(s, ci), v), 4, c.filled()))).map_err(err)?;
+        }
+        chart.configure_series_labels().background_style(WHITE.mix(0.85)).border_style(BLACK).draw().map_err(err)?;
+        Ok(())
+    })
+}
+
 /// Blue (0) -> red (1), the paper's reward colouring.
 pub fn blue_red(t: f64) -> RGBColor {
     let t = if t.is_finite() { t.clamp(0.0, 1.0) } else { 0.0 };

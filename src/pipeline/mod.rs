@@ -17,6 +17,7 @@ pub mod code_hash;
 pub mod code_identity;
 pub mod data_stages;
 pub mod runner;
+pub mod slurm;
 pub mod stamps;
 pub mod sweep;
 
@@ -32,7 +33,7 @@ struct Experiment {
 }
 
 /// Top-level sections that are not a stage's.
-const PIPELINE_SECTIONS: &[&str] = &["experiment", "sweep"];
+const PIPELINE_SECTIONS: &[&str] = &["experiment", "sweep", "slurm"];
 
 /// A loaded, validated pipeline: its variants and the stage runs they need.
 pub struct Pipeline {
@@ -42,6 +43,8 @@ pub struct Pipeline {
     /// Every distinct stage run, in dependency order: variants whose stage has the same
     /// resolved config and the same input runs share one.
     pub runs: Vec<StageRun>,
+    /// sbatch settings (`[slurm]`) for `pve run --executor slurm`.
+    pub slurm: slurm::SlurmSection,
 }
 
 /// One setting of the sweep.
@@ -104,7 +107,11 @@ impl Pipeline {
             );
             per_variant.push((settings, stages));
         }
-        Ok(plan(name, per_variant))
+        let names: Vec<&str> = base.iter().map(|s| s.name()).collect();
+        let slurm = slurm::SlurmSection::parse(&file.table, &names)?;
+        let mut pipeline = plan(name, per_variant);
+        pipeline.slurm = slurm;
+        Ok(pipeline)
     }
 
     /// The stage called `name` (of the first variant).
@@ -122,6 +129,31 @@ impl Pipeline {
         self.variants[0].runs.iter().map(|&r| self.runs[r].stage.name()).collect()
     }
 
+    /// Keeps only the variants `keep` (indices, in order) and the runs they use.
+    pub fn restrict(&mut self, keep: &[usize]) {
+        let used: Vec<bool> =
+            (0..self.runs.len()).map(|r| keep.iter().any(|&v| self.variants[v].runs.contains(&r))).collect();
+        let mut new_index = vec![usize::MAX; self.runs.len()];
+        let mut runs = Vec::new();
+        for (i, mut run) in std::mem::take(&mut self.runs).into_iter().enumerate() {
+            if used[i] {
+                new_index[i] = runs.len();
+                // A gathering run (the report) keeps the runs of the kept variants.
+                run.inputs.retain(|_, r| new_index[*r] != usize::MAX);
+                run.inputs.values_mut().for_each(|r| *r = new_index[*r]);
+                run.variants =
+                    keep.iter().enumerate().filter(|(_, v)| run.variants.contains(v)).map(|(j, _)| j).collect();
+                runs.push(run);
+            }
+        }
+        let mut variants: Vec<Option<Variant>> = std::mem::take(&mut self.variants).into_iter().map(Some).collect();
+        self.variants = keep.iter().map(|&v| variants[v].take().expect("each kept once")).collect();
+        for v in &mut self.variants {
+            v.runs.iter_mut().for_each(|r| *r = new_index[*r]);
+        }
+        self.runs = runs;
+    }
+
     /// Whether the file sweeps (more than one variant, or any setting).
     pub fn is_sweep(&self) -> bool {
         self.variants.len() > 1 || !self.variants[0].settings.is_empty()
@@ -136,9 +168,9 @@ fn build_stages(file: &PipelineFile) -> Result<Vec<Box<dyn Stage>>> {
         stages.extend(build(file)?);
     }
     for s in &stages {
-        for input in s.inputs() {
+        for input in s.inputs().iter().copied().chain(s.gathers()) {
             anyhow::ensure!(
-                stages.iter().any(|t| t.name() == *input),
+                stages.iter().any(|t| t.name() == input),
                 "stage {} reads {input}, which this pipeline does not have",
                 s.name()
             );
@@ -163,6 +195,10 @@ fn plan(experiment: String, per_variant: Vec<(sweep::Settings, Vec<Box<dyn Stage
                 let i = stages.iter().position(|s| s.name() == *input).expect("inputs were checked");
                 h.update([0]);
                 h.update(identities[v][i].as_bytes());
+            }
+            // A gathering stage reads every variant's runs: one run serves the whole sweep.
+            if !stage.gathers().is_empty() {
+                h.update(b"\0gathers every variant");
             }
             identities[v].push(format!("{:x}", h.finalize()));
         }
@@ -193,21 +229,30 @@ fn plan(experiment: String, per_variant: Vec<(sweep::Settings, Vec<Box<dyn Stage
                 Some(_) => format!("{name}@{}", &identity[..12]),
             };
             let v0 = &variants[members[0]];
-            let inputs = stage
-                .inputs()
-                .iter()
-                .map(|input| {
-                    let r = v0.runs.iter().copied().find(|&r| runs[r].stage.name() == *input);
-                    (input.to_string(), r.expect("inputs come first"))
-                })
-                .collect();
+            let inputs = if stage.gathers().is_empty() {
+                stage
+                    .inputs()
+                    .iter()
+                    .map(|input| {
+                        let r = v0.runs.iter().copied().find(|&r| runs[r].stage.name() == *input);
+                        (input.to_string(), r.expect("inputs come first"))
+                    })
+                    .collect()
+            } else {
+                gathered(&runs, &stage.gathers())
+            };
             for &v in members {
                 variants[v].runs.push(runs.len());
             }
             runs.push(StageRun { id, stage, inputs, variants: members.clone() });
         }
     }
-    Pipeline { experiment, variants, runs }
+    Pipeline { experiment, variants, runs, slurm: Default::default() }
+}
+
+/// Every run of the `stages` so far, keyed by run id: a gathering stage's inputs.
+pub(crate) fn gathered(runs: &[StageRun], stages: &[&str]) -> BTreeMap<String, usize> {
+    runs.iter().enumerate().filter(|(_, r)| stages.contains(&r.stage.name())).map(|(i, r)| (r.id.clone(), i)).collect()
 }
 
 /// The label of each run of one stage: `None` when all variants share it; otherwise the

@@ -20,15 +20,18 @@ use crate::stage::PipelineFile;
 pub type Settings = Vec<(String, toml::Value)>;
 
 /// Sections whose keys cannot be swept, and why.
-const UNSWEEPABLE: &[(&str, &str)] =
-    &[("experiment", "it names the experiment's directory, which all variants share"), ("sweep", "it is the sweep")];
+const UNSWEEPABLE: &[(&str, &str)] = &[
+    ("experiment", "it names the experiment's directory, which all variants share"),
+    ("sweep", "it is the sweep"),
+    ("slurm", "it changes where stages run, not what they compute"),
+];
 
 /// The variants of a pipeline file: one with no settings when it has no `[sweep]`.
 pub fn variants(file: &PipelineFile) -> Result<Vec<Settings>> {
     let Some(sweep) = file.table.get("sweep") else {
         return Ok(vec![Vec::new()]);
     };
-    let at = |key: &str| file.line_of_quoted(key).map_or(String::new(), |l| format!(" (line {l})"));
+    let at = |key: &str| line_of(file, key).map_or(String::new(), |l| format!(" (line {l})"));
     let sweep = sweep.as_table().with_context(|| format!("`sweep`{}: expected a table", at("sweep")))?;
     // Each axis: its points, each point the (key, value) pairs it sets.
     let mut axes: Vec<(usize, Vec<Settings>)> = Vec::new();
@@ -48,7 +51,7 @@ pub fn variants(file: &PipelineFile) -> Result<Vec<Settings>> {
                     lists.push((k.clone(), list(file, k, v, &at(k))?));
                 }
                 // The table is sorted by key; the file's order is the one to keep.
-                lists.sort_by_key(|(k, _)| file.line_of_quoted(k));
+                lists.sort_by_key(|(k, _)| line_of(file, k));
                 let Some((first, n)) = lists.first().map(|(k, l)| (k.clone(), l.len())) else {
                     bail!("`sweep.zip`{}: an empty group; give it two or more lists of one length", at("zip"));
                 };
@@ -62,12 +65,12 @@ pub fn variants(file: &PipelineFile) -> Result<Vec<Settings>> {
                     );
                 }
                 let points = (0..n).map(|i| lists.iter().map(|(k, l)| (k.clone(), l[i].clone())).collect()).collect();
-                let line = lists.iter().filter_map(|(k, _)| file.line_of_quoted(k)).min().unwrap_or(0);
+                let line = lists.iter().filter_map(|(k, _)| line_of(file, k)).min().unwrap_or(0);
                 axes.push((line, points));
             }
         } else {
             let points = list(file, key, value, &at(key))?.into_iter().map(|v| vec![(key.clone(), v)]).collect();
-            axes.push((file.line_of_quoted(key).unwrap_or(0), points));
+            axes.push((line_of(file, key).unwrap_or(0), points));
         }
     }
     axes.sort_by_key(|(line, _)| *line);
@@ -150,4 +153,17 @@ pub fn without_snippet(e: anyhow::Error) -> anyhow::Error {
         ),
         None => e,
     }
+}
+
+/// The line (1-based) where a quoted key (`"train.seed" =`) or a sweep section (`[sweep]`,
+/// `[[sweep.zip]]`) starts, for messages.
+fn line_of(file: &PipelineFile, key: &str) -> Option<usize> {
+    let starts = [
+        format!("\"{key}\""),
+        format!("'{key}'"),
+        format!("[[sweep.{key}]]"),
+        format!("[sweep.{key}]"),
+        format!("[{key}]"),
+    ];
+    file.text.lines().position(|l| starts.iter().any(|s| l.trim_start().starts_with(s.as_str()))).map(|i| i + 1)
 }

@@ -10,6 +10,7 @@ pub mod encode;
 pub mod import;
 pub mod nfq;
 pub mod probe;
+pub mod report;
 pub mod train;
 pub mod viz;
 
@@ -25,4 +26,5 @@ pub const REGISTRY: &[(&[&str], Build)] = &[
     (probe::SECTIONS, probe::from_pipeline),
     (nfq::SECTIONS, nfq::from_pipeline),
     (viz::SECTIONS, viz::from_pipeline),
+    (report::SECTIONS, report::from_pipeline),
 ];

@@ -14,7 +14,7 @@ use std::fmt::Write;
 use std::path::Path;
 use std::sync::Arc;
 
-use anyhow::{Context, Result, ensure};
+use anyhow::{Context, Result, bail, ensure};
 use arrow_array::{ArrayRef, Float64Array, RecordBatch, StringArray, UInt64Array};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -159,28 +159,46 @@ pub fn gtc(s: &[f64], ds: usize, y: &[f64], dy: usize) -> Vec<f64> {
 /// sample and each of its `k` nearest neighbours (Euclidean, in learned state `s`), the
 /// sample itself excluded. [`probe_states`] passes states and true states normalised with
 /// training-split statistics, so the alpha-scaled velocity dimensions do not dominate.
-pub fn knn_mse(s: &[f64], ds: usize, y: &[f64], dy: usize, k: usize) -> f64 {
+pub fn knn_mse(s: &[f64], ds: usize, y: &[f64], dy: usize, k: usize) -> Result<f64> {
     let n = s.len() / ds;
     let k = k.min(n.saturating_sub(1));
     if k == 0 {
-        return f64::NAN;
+        return Ok(f64::NAN);
     }
+    let neighbours = nearest(s, ds, k)?;
     let mut total = 0.0;
-    let mut dist: Vec<(f64, usize)> = Vec::with_capacity(n);
-    for i in 0..n {
-        dist.clear();
-        for j in 0..n {
-            if j != i {
-                let d: f64 = (0..ds).map(|c| (s[i * ds + c] - s[j * ds + c]).powi(2)).sum();
-                dist.push((d, j));
-            }
-        }
-        dist.select_nth_unstable_by(k - 1, |a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-        for &(_, j) in &dist[..k] {
+    for (i, near) in neighbours.chunks(k).enumerate() {
+        for &j in near {
             total += (0..dy).map(|c| (y[i * dy + c] - y[j * dy + c]).powi(2)).sum::<f64>() / k as f64;
         }
     }
-    total / n as f64
+    Ok(total / n as f64)
+}
+
+/// The `k` nearest neighbours of every row of `s` (n x ds), itself excluded, through a k-d
+/// tree (kiddo's dimension is a compile-time constant, hence the dispatch).
+fn nearest(s: &[f64], ds: usize, k: usize) -> Result<Vec<usize>> {
+    fn within<const D: usize>(s: &[f64], k: usize) -> Vec<usize> {
+        use kiddo::{ImmutableKdTree, SquaredEuclidean};
+        let points: Vec<[f64; D]> = s.chunks_exact(D).map(|c| c.try_into().expect("D columns")).collect();
+        let tree: ImmutableKdTree<f64, D> = ImmutableKdTree::new_from_slice(&points).expect("points to index");
+        let wanted = std::num::NonZero::new(k + 1).expect("k + 1 > 0");
+        let mut out = Vec::with_capacity(points.len() * k);
+        for (i, p) in points.iter().enumerate() {
+            let found = tree.query(p).nearest_n::<SquaredEuclidean<f64>>(wanted).execute();
+            out.extend(found.into_iter().map(|r| r.item as usize).filter(|&j| j != i).take(k));
+        }
+        out
+    }
+    macro_rules! dispatch {
+        ($($d:literal)*) => {
+            match ds {
+                $($d => Ok(within::<$d>(s, k)),)*
+                _ => bail!("KNN-MSE: states of {ds} dimensions; the k-d tree takes 1 to 32"),
+            }
+        };
+    }
+    dispatch!(1 2 3 4 5 6 7 8 9 10 11 12 13 14 15 16 17 18 19 20 21 22 23 24 25 26 27 28 29 30 31 32)
 }
 
 /// Rows usable for probing: those with a velocity (every step but an episode's first).
@@ -229,7 +247,7 @@ pub fn probe_states(
         encoder: name.into(),
         mse: mse(&pred, &yn_te, dy),
         gtc: gtc(s_te, ds, y_te, dy),
-        knn_mse: knn_mse(&xn_te, ds, &yn_te, dy, cfg.knn_k),
+        knn_mse: knn_mse(&xn_te, ds, &yn_te, dy, cfg.knn_k)?,
     })
 }
 
@@ -340,6 +358,21 @@ pub fn probe(encode_dir: &Path, out: &Path, cfg: &ProbeConfig) -> Result<ProbeRe
         ("value", Arc::new(Float64Array::from_iter_values(rows_.iter().map(|r| r.2))) as ArrayRef),
         ("encoder", col(&|r| r.3.clone())),
         ("seed", Arc::new(UInt64Array::from_iter_values(rows_.iter().map(|_| cfg.seed))) as ArrayRef),
+        ("task", col(&|_| task.name.clone())),
+        ("camera", col(&|_| camera.clone())),
+        // The paper's Table 1 figure for the trained encoder's test MSE, where it has one.
+        (
+            "paper",
+            Arc::new(
+                rows_
+                    .iter()
+                    .map(|r| match (r.1.as_str(), r.3.as_str(), task.builtin) {
+                        ("test_mse", "trained", Some(b)) => paper_mse(b, &camera, &r.0),
+                        _ => None,
+                    })
+                    .collect::<Float64Array>(),
+            ) as ArrayRef,
+        ),
     ])?;
     let provenance = serde_json::json!({ "probe": cfg, "encode": meta, "versions": crate::versions() }).to_string();
     crate::io::parquet::write_parquet(&out.join("metrics.parquet"), &batch, &[("pve".into(), provenance)])?;

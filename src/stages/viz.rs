@@ -49,7 +49,7 @@ impl Pca {
                 }
             }
         }
-        let (values, vectors) = jacobi_eigen(cov, d);
+        let (values, vectors) = symmetric_eigen(cov, d);
         let mut order: Vec<usize> = (0..d).collect();
         order.sort_by(|&a, &b| values[b].total_cmp(&values[a]));
         let components = order
@@ -90,47 +90,12 @@ impl Pca {
     }
 }
 
-/// Eigen-decomposition of a symmetric d x d matrix by cyclic Jacobi rotations (d is the state
-/// dimension, a handful). Returns eigenvalues and the eigenvectors as columns.
-fn jacobi_eigen(mut a: Vec<f64>, d: usize) -> (Vec<f64>, Vec<f64>) {
-    let mut v: Vec<f64> = (0..d * d).map(|i| if i / d == i % d { 1.0 } else { 0.0 }).collect();
-    for _ in 0..100 {
-        let off: f64 = (0..d)
-            .flat_map(|i| (0..d).filter(move |&j| j != i).map(move |j| (i, j)))
-            .map(|(i, j)| a[i * d + j].powi(2))
-            .sum();
-        let scale: f64 = (0..d).map(|i| a[i * d + i].powi(2)).sum();
-        if off <= 1e-30 * scale.max(1e-300) {
-            break;
-        }
-        for p in 0..d {
-            for q in p + 1..d {
-                if a[p * d + q].abs() < 1e-300 {
-                    continue;
-                }
-                let theta = (a[q * d + q] - a[p * d + p]) / (2.0 * a[p * d + q]);
-                let t = theta.signum() / (theta.abs() + (theta * theta + 1.0).sqrt());
-                let t = if theta == 0.0 { 1.0 } else { t };
-                let (c, s) = (1.0 / (t * t + 1.0).sqrt(), t / (t * t + 1.0).sqrt());
-                for k in 0..d {
-                    let (akp, akq) = (a[k * d + p], a[k * d + q]);
-                    a[k * d + p] = c * akp - s * akq;
-                    a[k * d + q] = s * akp + c * akq;
-                }
-                for k in 0..d {
-                    let (apk, aqk) = (a[p * d + k], a[q * d + k]);
-                    a[p * d + k] = c * apk - s * aqk;
-                    a[q * d + k] = s * apk + c * aqk;
-                }
-                for k in 0..d {
-                    let (vkp, vkq) = (v[k * d + p], v[k * d + q]);
-                    v[k * d + p] = c * vkp - s * vkq;
-                    v[k * d + q] = s * vkp + c * vkq;
-                }
-            }
-        }
-    }
-    ((0..d).map(|i| a[i * d + i]).collect(), v)
+/// Eigen-decomposition of a symmetric d x d matrix (row-major): eigenvalues and the
+/// eigenvectors as columns, row-major.
+fn symmetric_eigen(a: Vec<f64>, d: usize) -> (Vec<f64>, Vec<f64>) {
+    let eig = nalgebra::SymmetricEigen::new(nalgebra::DMatrix::from_row_slice(d, d, &a));
+    let vectors = (0..d * d).map(|i| eig.eigenvectors[(i / d, i % d)]).collect();
+    (eig.eigenvalues.iter().copied().collect(), vectors)
 }
 
 fn rgb(t: f64) -> rerun::Color {
@@ -467,6 +432,10 @@ impl Stage for Viz {
     }
     fn code_hash(&self) -> &'static str {
         crate::pipeline::code_hash::of(module_path!())
+    }
+    /// rerun's row and chunk ids in the recording are time-based.
+    fn fingerprint_skips(&self) -> &'static [&'static str] {
+        &["recording.rrd"]
     }
     fn run(&self, ctx: &Ctx) -> Result<Summary> {
         let inp = VizInputs {

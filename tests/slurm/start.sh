@@ -68,16 +68,20 @@ if [ ! -s "$DIR/munge/munge.key" ]; then
 fi
 chmod 0400 "$DIR/munge/munge.key"
 
-# -F keeps munged in the foreground so $! is its real PID.
-# --force: munged otherwise refuses to start as root / with an existing
-# stale socket or lock left by a killed run.
+# -F keeps munged in the foreground so $! is its real PID (it then logs to
+# stderr, i.e. log/munged.out, not --log-file).
+# --force: without it munged refuses a socket whose path is not traversable by
+# everyone ("Socket is inaccessible: execute permissions for all required"),
+# and `mktemp -d` dirs are 0700; with it that is only a warning.
+# Drop a stale socket from a killed run so the wait below sees the new one.
+rm -f "$SOCK"
 munged -F --force \
     --key-file="$DIR/munge/munge.key" \
     --socket="$SOCK" \
     --pid-file="$DIR/munge/munged.pid" \
     --log-file="$DIR/log/munged.log" \
     --seed-file="$DIR/munge/munged.seed" \
-    >>"$DIR/log/munged.out" 2>&1 &
+    </dev/null >>"$DIR/log/munged.out" 2>&1 &
 echo $! >"$DIR/munged.pid"
 
 # Wait for the socket before slurm tries to authenticate through it.
@@ -156,12 +160,15 @@ export SLURM_CONF=$DIR/slurm.conf
 cd "$DIR"
 
 # --- daemons -----------------------------------------------------------------
-# -D: foreground, so $! is the daemon itself; -i: ignore state from a previous
-# run in the same DIR (clean start, no stale jobs).
-slurmctld -D -i -f "$SLURM_CONF" >>"$DIR/log/slurmctld.out" 2>&1 &
+# Daemon stdio goes to files/dev/null so a caller capturing our output
+# (e.g. Rust Command::output) is not kept waiting on an inherited pipe.
+# -D: foreground, so $! is the daemon itself; -c: discard job/node state
+# saved by a previous run in the same DIR (-i would only ignore read errors
+# and bring old jobs back).
+slurmctld -D -c -f "$SLURM_CONF" </dev/null >>"$DIR/log/slurmctld.out" 2>&1 &
 echo $! >"$DIR/slurmctld.pid"
 # -N localhost: register as NodeName=localhost whatever `hostname` says.
-slurmd -D -N localhost -f "$SLURM_CONF" >>"$DIR/log/slurmd.out" 2>&1 &
+slurmd -D -N localhost -f "$SLURM_CONF" </dev/null >>"$DIR/log/slurmd.out" 2>&1 &
 echo $! >"$DIR/slurmd.pid"
 
 # Poll until the node is idle (or a daemon dies / timeout).

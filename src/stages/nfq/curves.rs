@@ -68,16 +68,54 @@ pub struct EpochStats {
     pub max: f64,
 }
 
-/// Per source (in `cfg.sources` order) and epoch: mean, standard error, min and max over trials.
-pub fn epoch_stats(rows: &[CurveRow], cfg: &NfqConfig) -> Vec<(String, Vec<EpochStats>)> {
-    let stats = |v: Vec<f64>| EpochStats {
-        trials: v.len(),
-        mean: mean(&v),
-        stderr: stderr(&v),
-        min: v.iter().copied().fold(f64::INFINITY, f64::min),
-        max: v.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+/// Per source (in `cfg.sources` order) and epoch: mean, standard error, min and max over
+/// trials, as a polars group-by over the curves.
+pub fn epoch_stats(rows: &[CurveRow], cfg: &NfqConfig) -> Result<Vec<(String, Vec<EpochStats>)>> {
+    use polars::prelude::*;
+    let df = df!(
+        "source" => rows.iter().map(|r| r.source.as_str()).collect::<Vec<_>>(),
+        "epoch" => rows.iter().map(|r| r.result.epoch as u32).collect::<Vec<_>>(),
+        "return" => rows.iter().map(|r| r.result.ret).collect::<Vec<_>>(),
+    )?;
+    let stats = df
+        .lazy()
+        .group_by([col("source"), col("epoch")])
+        .agg([
+            col("return").count().cast(DataType::UInt32).alias("trials"),
+            col("return").mean().alias("mean"),
+            // One trial has no spread: its standard error is 0, as in `stats::stderr`.
+            (col("return").std(1) / col("return").count().cast(DataType::Float64).sqrt())
+                .fill_null(lit(0.0))
+                .alias("stderr"),
+            col("return").min().alias("min"),
+            col("return").max().alias("max"),
+        ])
+        .sort(["source", "epoch"], Default::default())
+        .collect()?;
+    let source = stats.column("source")?.str()?.clone();
+    let epoch = stats.column("epoch")?.u32()?.clone();
+    let trials = stats.column("trials")?.u32()?.clone();
+    let f = |name: &str| -> Result<Vec<f64>> {
+        Ok(stats.column(name)?.f64()?.iter().map(|v| v.unwrap_or(f64::NAN)).collect())
     };
-    cfg.sources.iter().map(|s| (s.clone(), per_epoch(rows, s, cfg.epochs).into_iter().map(stats).collect())).collect()
+    let (m, se, lo, hi) = (f("mean")?, f("stderr")?, f("min")?, f("max")?);
+    let mut out = Vec::new();
+    for s in &cfg.sources {
+        let mut per = Vec::with_capacity(cfg.epochs);
+        for i in (0..stats.height()).filter(|&i| source.get(i) == Some(s.as_str())) {
+            ensure!(epoch.get(i) == Some(per.len() as u32), "NFQ curves of {s}: epoch {} is missing", per.len());
+            per.push(EpochStats {
+                trials: trials.get(i).unwrap_or(0) as usize,
+                mean: m[i],
+                stderr: se[i],
+                min: lo[i],
+                max: hi[i],
+            });
+        }
+        ensure!(per.len() == cfg.epochs, "NFQ curves of {s}: {} of {} epochs", per.len(), cfg.epochs);
+        out.push((s.clone(), per));
+    }
+    Ok(out)
 }
 
 /// Per source: its final level, best epoch, when it reached 90% of the true state's final
@@ -187,7 +225,7 @@ pub fn write_curves(path: &Path, rows: &[CurveRow], metadata: &[(String, String)
 
 /// `epochs.parquet`: [`epoch_stats`] as a table.
 pub fn write_epochs(path: &Path, rows: &[CurveRow], cfg: &NfqConfig, metadata: &[(String, String)]) -> Result<()> {
-    let stats = epoch_stats(rows, cfg);
+    let stats = epoch_stats(rows, cfg)?;
     let flat: Vec<(&str, usize, &EpochStats)> =
         stats.iter().flat_map(|(s, v)| v.iter().enumerate().map(move |(e, x)| (s.as_str(), e, x))).collect();
     let f64s = |f: &dyn Fn(&EpochStats) -> f64| -> ArrayRef {
@@ -284,7 +322,7 @@ pub fn read_curves(path: &Path) -> Result<Vec<CurveRow>> {
 
 /// The paper's learning-curve figure: mean, standard-error band and min-max band per source.
 pub fn plot_curves(path: &Path, title: &str, rows: &[CurveRow], cfg: &NfqConfig, optimal: Option<f64>) -> Result<()> {
-    let bands: Vec<crate::io::plot::Band> = epoch_stats(rows, cfg)
+    let bands: Vec<crate::io::plot::Band> = epoch_stats(rows, cfg)?
         .into_iter()
         .map(|(s, v)| crate::io::plot::Band {
             name: s.replace('_', " "),

@@ -1,0 +1,624 @@
+//! `pve report`: one table across the variants of a sweep. Polars scans every variant's
+//! probe `metrics.parquet`, training `log.parquet` and NFQ `epochs.parquet` lazily into one
+//! long table (setting, seeds, run, task, camera, encoder, metric, target, value, paper) and
+//! aggregates it per setting: mean, standard error and range over the seeds, and the ratio
+//! to the paper's Table 1.
+//!
+//! A variant's *setting* is its non-seed settings (a key whose last part is `seed` is a
+//! seed): the runs of one setting differ only in seeds, so their spread is the seed spread.
+//! Two settings that differ in one key are also compared pair by pair, on equal seeds.
+//!
+//! Outputs: `report.parquet` (one row per setting, encoder, metric and target: n, mean,
+//! stderr, min, max, paper, ratio), `pairs.parquet` (the paired comparisons), `report.md`
+//! and `ratios.png` (the trained encoder's Table 1 ratios with standard-error bars).
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::Path;
+
+use anyhow::{Context, Result, bail, ensure};
+use polars::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::stage::{Ctx, PipelineFile, Stage, Summary, VariantInfo};
+
+pub const SECTIONS: &[&str] = &["report"];
+pub const TABLE: &str = "report.parquet";
+pub const PAIRS: &str = "pairs.parquet";
+pub const MARKDOWN: &str = "report.md";
+pub const FIGURE: &str = "ratios.png";
+
+/// The stages a report can read.
+const READABLE: [&str; 3] = ["train", "probe", "nfq"];
+
+/// The `[report]` section: with it, `pve run` runs the report after every variant.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ReportConfig {
+    /// Which stages' outputs it reads: any of train (steps, time), probe (Table 1) and nfq
+    /// (final greedy returns). Each must be in the pipeline; `pve run` runs them first.
+    pub stages: Vec<String>,
+}
+
+impl Default for ReportConfig {
+    fn default() -> Self {
+        ReportConfig { stages: READABLE.iter().map(|s| s.to_string()).collect() }
+    }
+}
+
+pub struct Report {
+    pub cfg: ReportConfig,
+}
+
+pub fn from_pipeline(file: &PipelineFile) -> Result<Vec<Box<dyn Stage>>> {
+    #[derive(Deserialize)]
+    struct Sections {
+        report: Option<ReportConfig>,
+    }
+    match file.sections::<Sections>()?.report {
+        Some(cfg) => Ok(vec![Box::new(Report::new(cfg)?)]),
+        None => Ok(Vec::new()),
+    }
+}
+
+impl Report {
+    pub fn new(cfg: ReportConfig) -> Result<Report> {
+        ensure!(!cfg.stages.is_empty(), "report.stages is empty: expected some of {}", READABLE.join(", "));
+        for s in &cfg.stages {
+            ensure!(
+                READABLE.contains(&s.as_str()),
+                "report.stages: unknown stage '{s}', expected {}",
+                READABLE.join(", ")
+            );
+        }
+        Ok(Report { cfg })
+    }
+}
+
+impl Stage for Report {
+    fn name(&self) -> &str {
+        "report"
+    }
+    fn inputs(&self) -> &'static [&'static str] {
+        &[]
+    }
+    fn gathers(&self) -> Vec<&str> {
+        self.cfg.stages.iter().map(String::as_str).collect()
+    }
+    fn config(&self) -> serde_json::Value {
+        serde_json::to_value(&self.cfg).expect("report config serialises")
+    }
+    fn code_hash(&self) -> &'static str {
+        crate::pipeline::code_hash::of(module_path!())
+    }
+    fn run(&self, ctx: &Ctx) -> Result<Summary> {
+        report(ctx, &self.cfg, &ctx.out)
+    }
+}
+
+/// Whether a dotted key is a seed.
+fn is_seed(key: &str) -> bool {
+    key.rsplit('.').next() == Some("seed")
+}
+
+/// `key=value,...` of the settings `keep` selects; "default" when none.
+fn label_of(v: &VariantInfo, keep: impl Fn(&str) -> bool) -> String {
+    let parts: Vec<String> = v.settings.iter().filter(|(k, _)| keep(k)).map(|(k, x)| format!("{k}={x}")).collect();
+    if parts.is_empty() { "default".into() } else { parts.join(",") }
+}
+
+/// One gathered run: its directory, and the setting and seeds of the (first) variant using it.
+struct Source<'a> {
+    setting: String,
+    seeds: String,
+    run: &'a str,
+    dir: &'a Path,
+}
+
+/// The runs of `stage`, once per setting (a run shared by variants of one setting counts once).
+fn sources<'a>(ctx: &'a Ctx, stage: &str) -> Result<Vec<Source<'a>>> {
+    let mut out: Vec<Source> = Vec::new();
+    for v in &ctx.variants {
+        let run = v.runs.get(stage).with_context(|| format!("variant {} has no {stage} stage", v.label))?;
+        let setting = label_of(v, |k| !is_seed(k));
+        if out.iter().any(|s| s.run == run.as_str() && s.setting == setting) {
+            continue;
+        }
+        let dir = ctx.input(run)?;
+        out.push(Source { setting, seeds: label_of(v, is_seed), run, dir });
+    }
+    Ok(out)
+}
+
+/// A lazy scan of one run's Parquet file, with the run's setting, seeds and id as columns.
+fn scan(src: &Source, file: &str) -> Result<LazyFrame> {
+    let path = src.dir.join(file);
+    ensure!(path.is_file(), "{}: missing (run {} has not written it)", path.display(), src.run);
+    let lf = LazyFrame::scan_parquet(PlRefPath::new(path.to_string_lossy().as_ref()), ScanArgsParquet::default())
+        .map_err(|e| anyhow::anyhow!("cannot scan {}: {e}", path.display()))?;
+    Ok(lf.with_columns([
+        lit(src.setting.as_str()).alias("setting"),
+        lit(src.seeds.as_str()).alias("seeds"),
+        lit(src.run).alias("run"),
+    ]))
+}
+
+/// The long table's columns, in order.
+fn long_columns() -> Vec<Expr> {
+    ["setting", "seeds", "run", "task", "camera", "encoder", "metric", "target", "value", "paper"]
+        .iter()
+        .map(|c| col(*c))
+        .collect()
+}
+
+/// Every gathered run's figures as one long lazy table.
+fn long_table(ctx: &Ctx, cfg: &ReportConfig) -> Result<LazyFrame> {
+    let null_str = || lit(NULL).cast(DataType::String);
+    let mut parts: Vec<LazyFrame> = Vec::new();
+    for stage in &cfg.stages {
+        for src in sources(ctx, stage)? {
+            let lf = scan(&src, stage_file(stage))?;
+            parts.push(match stage.as_str() {
+                "probe" => lf
+                    .filter(col("metric").neq(lit("gtc")))
+                    .with_columns([col("value").cast(DataType::Float64)])
+                    .select(long_columns()),
+                "train" => {
+                    let one = |metric: &str, value: Expr| {
+                        lf.clone().select([
+                            col("setting").first(),
+                            col("seeds").first(),
+                            col("run").first(),
+                            null_str().alias("task"),
+                            null_str().alias("camera"),
+                            lit("trained").alias("encoder"),
+                            lit(metric).alias("metric"),
+                            lit("all").alias("target"),
+                            value.cast(DataType::Float64).alias("value"),
+                            lit(NULL).cast(DataType::Float64).alias("paper"),
+                        ])
+                    };
+                    concat(
+                        [one("train_steps", col("step").max()), one("train_seconds", col("wall_s").max())],
+                        UnionArgs::default(),
+                    )?
+                }
+                "nfq" => lf
+                    // "Final" as the NFQ summary reads it: the mean over the last five epochs.
+                    .filter(col("epoch").cast(DataType::Int64).gt(col("epoch").cast(DataType::Int64).max() - lit(5)))
+                    .group_by_stable([col("setting"), col("seeds"), col("run"), col("source")])
+                    .agg([col("mean").mean().alias("value")])
+                    .select([
+                        col("setting"),
+                        col("seeds"),
+                        col("run"),
+                        null_str().alias("task"),
+                        null_str().alias("camera"),
+                        col("source").alias("encoder"),
+                        lit("nfq_final_return").alias("metric"),
+                        lit("all").alias("target"),
+                        col("value"),
+                        lit(NULL).cast(DataType::Float64).alias("paper"),
+                    ]),
+                other => bail!("report: cannot read stage {other}"),
+            });
+        }
+    }
+    Ok(concat(parts, UnionArgs::default())?)
+}
+
+fn stage_file(stage: &str) -> &'static str {
+    match stage {
+        "probe" => "metrics.parquet",
+        "train" => crate::stages::train::LOG,
+        _ => crate::stages::nfq::curves::EPOCHS,
+    }
+}
+
+/// Per setting, encoder, metric and target: n, mean, stderr, min, max, paper, ratio.
+fn aggregate(long: LazyFrame) -> Result<DataFrame> {
+    let keys = ["setting", "task", "camera", "encoder", "metric", "target"].map(col);
+    Ok(long
+        .group_by_stable(keys)
+        .agg([
+            col("value").count().cast(DataType::Float64).alias("n"),
+            col("value").mean().alias("mean"),
+            col("value").std(1).alias("std"),
+            col("value").min().alias("min"),
+            col("value").max().alias("max"),
+            col("paper").first().alias("paper"),
+        ])
+        .with_columns([
+            (col("std") / col("n").sqrt()).alias("stderr"),
+            (col("mean") / col("paper")).alias("ratio"),
+            col("n").cast(DataType::UInt32),
+        ])
+        .select(
+            [
+                "setting", "task", "camera", "encoder", "metric", "target", "n", "mean", "stderr", "min", "max",
+                "paper", "ratio",
+            ]
+            .map(col),
+        )
+        .collect()?)
+}
+
+/// Pairs of settings to compare: those that differ in exactly one key, or the only two
+/// settings there are (a zip changes several keys together): (keys, values in a, values in
+/// b, a, b).
+fn comparable(variants: &[VariantInfo]) -> Vec<(String, String, String, String, String)> {
+    let mut settings: Vec<(String, BTreeMap<&str, &str>)> = Vec::new();
+    for v in variants {
+        let label = label_of(v, |k| !is_seed(k));
+        if !settings.iter().any(|(l, _)| *l == label) {
+            let map = v.settings.iter().filter(|(k, _)| !is_seed(k)).map(|(k, x)| (k.as_str(), x.as_str())).collect();
+            settings.push((label, map));
+        }
+    }
+    let mut out = Vec::new();
+    for (j, (lb, b)) in settings.iter().enumerate() {
+        for (la, a) in &settings[j + 1..] {
+            let diff: Vec<&str> = a.keys().filter(|k| a.get(*k) != b.get(*k)).copied().collect();
+            if a.len() == b.len() && !diff.is_empty() && (diff.len() == 1 || settings.len() == 2) {
+                let values = |m: &BTreeMap<&str, &str>| diff.iter().map(|k| m[k]).collect::<Vec<_>>().join(",");
+                out.push((diff.join(","), values(a), values(b), la.clone(), lb.clone()));
+            }
+        }
+    }
+    out
+}
+
+/// For each comparable pair of settings, per metric and target of the trained encoder (and
+/// NFQ sources): the runs paired on equal seeds, the mean ratio a / b and how often a is lower.
+fn paired(long: &LazyFrame, variants: &[VariantInfo]) -> Result<DataFrame> {
+    let mut parts = Vec::new();
+    for (key, va, vb, a, b) in comparable(variants) {
+        let side = |setting: &str, name: &str| {
+            long.clone().filter(col("setting").eq(lit(setting)).and(col("encoder").eq(lit("random")).not())).select([
+                col("seeds"),
+                col("encoder"),
+                col("metric"),
+                col("target"),
+                col("run").alias(format!("run_{name}")),
+                col("value").alias(name),
+            ])
+        };
+        // In the order of a's rows, so that the table follows the targets' order.
+        let args = JoinArgs { maintain_order: MaintainOrderJoin::Left, ..JoinArgs::new(JoinType::Inner) };
+        let on = ["seeds", "encoder", "metric", "target"].map(col);
+        parts.push(
+            side(&a, "a")
+                .join(side(&b, "b"), on.clone(), on, args)
+                // A run both settings share (a training under two probe settings) is no pair.
+                .filter(col("run_a").neq(col("run_b")))
+                .with_columns([
+                    (col("a") / col("b")).alias("ratio"),
+                    col("a").lt(col("b")).cast(DataType::UInt32).alias("a_lower"),
+                ])
+                .group_by_stable(["encoder", "metric", "target"].map(col))
+                .agg([
+                    col("ratio").count().cast(DataType::UInt32).alias("pairs"),
+                    col("ratio").mean().alias("mean_ratio"),
+                    col("a_lower").sum().alias("a_lower"),
+                ])
+                .with_columns([
+                    lit(key.as_str()).alias("key"),
+                    lit(va.as_str()).alias("a"),
+                    lit(vb.as_str()).alias("b"),
+                ])
+                .select(["key", "a", "b", "encoder", "metric", "target", "pairs", "mean_ratio", "a_lower"].map(col)),
+        );
+    }
+    if parts.is_empty() {
+        return Ok(DataFrame::empty());
+    }
+    Ok(concat(parts, UnionArgs::default())?.collect()?)
+}
+
+fn report(ctx: &Ctx, cfg: &ReportConfig, out: &Path) -> Result<Summary> {
+    ensure!(!ctx.variants.is_empty(), "report: the pipeline has no variants");
+    let long = long_table(ctx, cfg)?;
+    let table = aggregate(long.clone()).context("report: aggregating the runs")?;
+    let pairs = paired(&long, &ctx.variants).context("report: pairing the settings")?;
+    write_parquet(&out.join(TABLE), table.clone())?;
+    write_parquet(&out.join(PAIRS), pairs.clone())?;
+    let text = markdown(ctx, &table, &pairs)?;
+    std::fs::write(out.join(MARKDOWN), &text)?;
+    let drawn = figure(&out.join(FIGURE), &ctx.experiment, &table)?;
+    let settings = strings(&table, "setting")?.into_iter().collect::<std::collections::BTreeSet<_>>().len();
+    let line = format!(
+        "{} variants, {settings} settings, {} rows, {} paired comparisons{}",
+        ctx.variants.len(),
+        table.height(),
+        pairs.height(),
+        if drawn { "" } else { " (no Table 1 figure: no target with a paper figure)" }
+    );
+    Ok(Summary { line, report: Some(text) })
+}
+
+fn write_parquet(path: &Path, mut df: DataFrame) -> Result<()> {
+    let file = std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
+    ParquetWriter::new(file)
+        .with_compression(ParquetCompression::Zstd(None))
+        .finish(&mut df)
+        .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", path.display()))?;
+    Ok(())
+}
+
+/// A string column as owned values ("" for null).
+fn strings(df: &DataFrame, name: &str) -> Result<Vec<String>> {
+    Ok(df.column(name)?.str()?.iter().map(|v| v.unwrap_or_default().to_string()).collect())
+}
+
+/// A float column (NaN for null).
+fn floats(df: &DataFrame, name: &str) -> Result<Vec<f64>> {
+    let c = df.column(name)?.cast(&DataType::Float64)?;
+    Ok(c.f64()?.iter().map(|v| v.unwrap_or(f64::NAN)).collect())
+}
+
+/// Four significant digits, plain.
+fn sig(v: f64) -> String {
+    if !v.is_finite() {
+        return "—".into();
+    }
+    if v == 0.0 {
+        return "0".into();
+    }
+    let decimals = (3 - v.abs().log10().floor() as i32).clamp(0, 10) as usize;
+    let text = format!("{v:.decimals$}");
+    if text.contains('.') { text.trim_end_matches('0').trim_end_matches('.').to_string() } else { text }
+}
+
+struct Rows {
+    setting: Vec<String>,
+    task: Vec<String>,
+    camera: Vec<String>,
+    encoder: Vec<String>,
+    metric: Vec<String>,
+    target: Vec<String>,
+    n: Vec<f64>,
+    mean: Vec<f64>,
+    stderr: Vec<f64>,
+    min: Vec<f64>,
+    max: Vec<f64>,
+    paper: Vec<f64>,
+    ratio: Vec<f64>,
+}
+
+impl Rows {
+    fn of(df: &DataFrame) -> Result<Rows> {
+        Ok(Rows {
+            setting: strings(df, "setting")?,
+            task: strings(df, "task")?,
+            camera: strings(df, "camera")?,
+            encoder: strings(df, "encoder")?,
+            metric: strings(df, "metric")?,
+            target: strings(df, "target")?,
+            n: floats(df, "n")?,
+            mean: floats(df, "mean")?,
+            stderr: floats(df, "stderr")?,
+            min: floats(df, "min")?,
+            max: floats(df, "max")?,
+            paper: floats(df, "paper")?,
+            ratio: floats(df, "ratio")?,
+        })
+    }
+    /// `mean ± stderr (min-max)`, or the value alone for one run.
+    fn cell(&self, i: usize) -> String {
+        if self.n[i] < 2.0 {
+            return sig(self.mean[i]);
+        }
+        format!("{} ± {} ({}-{})", sig(self.mean[i]), sig(self.stderr[i]), sig(self.min[i]), sig(self.max[i]))
+    }
+    fn find(&self, setting: &str, encoder: &str, metric: &str, target: &str) -> Option<usize> {
+        (0..self.setting.len()).find(|&i| {
+            self.setting[i] == setting
+                && self.encoder[i] == encoder
+                && self.metric[i] == metric
+                && self.target[i] == target
+        })
+    }
+}
+
+/// Distinct values in first-seen order.
+fn distinct(values: &[String]) -> Vec<&str> {
+    let mut out: Vec<&str> = Vec::new();
+    for v in values {
+        if !out.contains(&v.as_str()) {
+            out.push(v);
+        }
+    }
+    out
+}
+
+fn markdown(ctx: &Ctx, table: &DataFrame, pairs: &DataFrame) -> Result<String> {
+    let r = Rows::of(table)?;
+    let settings = distinct(&r.setting);
+    let mut s = format!("# Report: {}\n\n", ctx.experiment);
+    let seed_keys: Vec<&str> = {
+        let mut keys: Vec<&str> = Vec::new();
+        for v in &ctx.variants {
+            for (k, _) in v.settings.iter().filter(|(k, _)| is_seed(k)) {
+                if !keys.contains(&k.as_str()) {
+                    keys.push(k);
+                }
+            }
+        }
+        keys
+    };
+    let over =
+        if seed_keys.is_empty() { "one run each".to_string() } else { format!("over {}", seed_keys.join(" x ")) };
+    let _ = writeln!(
+        s,
+        "{} variants in {} settings, {over}. Each cell: mean ± standard error (min-max) over the \
+         setting's runs; probe figures are test MSE in normalised units (Table 1), ratio = mean / \
+         the paper's figure.\n",
+        ctx.variants.len(),
+        settings.len()
+    );
+    // Table 1 per task and camera, trained encoder.
+    let probe_rows: Vec<usize> = (0..r.metric.len()).filter(|&i| r.metric[i] == "test_mse").collect();
+    let mut tasks: Vec<(String, String)> = Vec::new();
+    for &i in &probe_rows {
+        let tc = (r.task[i].clone(), r.camera[i].clone());
+        if !tasks.contains(&tc) {
+            tasks.push(tc);
+        }
+    }
+    for (task, camera) in &tasks {
+        let _ = writeln!(s, "## {task} ({camera}): test MSE of the trained encoder\n");
+        let mut head = "| target |".to_string();
+        let mut rule = "| --- |".to_string();
+        for st in &settings {
+            head += &format!(" {st} |");
+            rule += " --- |";
+        }
+        head += " paper |";
+        rule += " --- |";
+        for st in &settings {
+            head += &format!(" ratio {st} |");
+            rule += " --- |";
+        }
+        let _ = writeln!(s, "{head}\n{rule}");
+        let of_task: Vec<String> = probe_rows
+            .iter()
+            .filter(|&&i| r.task[i] == *task && r.camera[i] == *camera)
+            .map(|&i| r.target[i].clone())
+            .collect();
+        let targets = distinct(&of_task);
+        for t in targets {
+            let mut line = format!("| {t} |");
+            let mut ratios = String::new();
+            let mut paper = f64::NAN;
+            for st in &settings {
+                match r.find(st, "trained", "test_mse", t) {
+                    Some(i) => {
+                        line += &format!(" {} |", r.cell(i));
+                        ratios += &format!(
+                            " {} |",
+                            if r.ratio[i].is_finite() { format!("{:.2}", r.ratio[i]) } else { "—".into() }
+                        );
+                        paper = r.paper[i];
+                    }
+                    None => {
+                        line += " |";
+                        ratios += " |";
+                    }
+                }
+            }
+            let _ = writeln!(s, "{line} {} |{ratios}", sig(paper));
+        }
+        // The other encoders and the whole-state metrics, one row per setting.
+        let _ = writeln!(
+            s,
+            "\n| setting | untrained (random) mean MSE | true-state mean MSE | GTC (trained) | KNN-MSE (trained) |\n| --- | --- | --- | --- | --- |"
+        );
+        for st in &settings {
+            let mean_of = |enc: &str| {
+                let v: Vec<f64> = probe_rows
+                    .iter()
+                    .filter(|&&i| r.setting[i] == *st && r.encoder[i] == enc && r.task[i] == *task)
+                    .map(|&i| r.mean[i])
+                    .collect();
+                if v.is_empty() { "—".to_string() } else { sig(v.iter().sum::<f64>() / v.len() as f64) }
+            };
+            let whole = |metric: &str| r.find(st, "trained", metric, "all").map_or("—".to_string(), |i| r.cell(i));
+            let _ = writeln!(
+                s,
+                "| {st} | {} | {} | {} | {} |",
+                mean_of("random"),
+                mean_of("true_state"),
+                whole("gtc_mean"),
+                whole("knn_mse")
+            );
+        }
+        s.push('\n');
+    }
+    // Training.
+    if r.metric.iter().any(|m| m == "train_steps") {
+        let _ = writeln!(s, "## Training\n\n| setting | runs | steps | wall time (s) |\n| --- | --- | --- | --- |");
+        for st in &settings {
+            if let (Some(i), Some(j)) =
+                (r.find(st, "trained", "train_steps", "all"), r.find(st, "trained", "train_seconds", "all"))
+            {
+                let _ = writeln!(s, "| {st} | {} | {} | {} |", r.n[i], r.cell(i), r.cell(j));
+            }
+        }
+        s.push('\n');
+    }
+    // NFQ.
+    let nfq: Vec<usize> = (0..r.metric.len()).filter(|&i| r.metric[i] == "nfq_final_return").collect();
+    if !nfq.is_empty() {
+        let _ = writeln!(
+            s,
+            "## NFQ: final greedy return (mean of the last 5 epochs' trial means)\n\n| setting | source | runs | return |\n| --- | --- | --- | --- |"
+        );
+        for &i in &nfq {
+            let _ = writeln!(s, "| {} | {} | {} | {} |", r.setting[i], r.encoder[i], r.n[i], r.cell(i));
+        }
+        s.push('\n');
+    }
+    // Paired comparisons.
+    if pairs.height() > 0 {
+        let (key, a, b) = (strings(pairs, "key")?, strings(pairs, "a")?, strings(pairs, "b")?);
+        let (enc, metric, target) = (strings(pairs, "encoder")?, strings(pairs, "metric")?, strings(pairs, "target")?);
+        let (n, ratio, lower) = (floats(pairs, "pairs")?, floats(pairs, "mean_ratio")?, floats(pairs, "a_lower")?);
+        let _ = writeln!(
+            s,
+            "## Paired comparisons\n\nSettings that differ in one key (or the only two settings), runs paired \
+             on equal seeds (runs both share left out): the mean of a / b over the pairs, and in how many pairs \
+             a is lower.\n\n| key: a vs b | encoder | metric | target | pairs | mean a / b | a lower |\n| --- | --- | --- | --- | --- | --- | --- |"
+        );
+        for i in 0..pairs.height() {
+            let _ = writeln!(
+                s,
+                "| {}: {} vs {} | {} | {} | {} | {} | {:.3} | {} of {} |",
+                key[i], a[i], b[i], enc[i], metric[i], target[i], n[i], ratio[i], lower[i], n[i]
+            );
+        }
+        s.push('\n');
+    }
+    Ok(s)
+}
+
+/// `ratios.png`: per target with a paper figure, each setting's ratio (mean / paper) with
+/// standard-error bars; false when no target has a paper figure.
+fn figure(path: &Path, experiment: &str, table: &DataFrame) -> Result<bool> {
+    let r = Rows::of(table)?;
+    let rows: Vec<usize> = (0..r.metric.len())
+        .filter(|&i| r.metric[i] == "test_mse" && r.encoder[i] == "trained" && r.paper[i].is_finite())
+        .collect();
+    if rows.is_empty() {
+        return Ok(false);
+    }
+    let categories: Vec<String> =
+        distinct(&rows.iter().map(|&i| format!("{} {}", r.task[i], r.target[i])).collect::<Vec<_>>())
+            .into_iter()
+            .map(String::from)
+            .collect();
+    let series: Vec<crate::io::plot::Bars> = distinct(&rows.iter().map(|&i| r.setting[i].clone()).collect::<Vec<_>>())
+        .into_iter()
+        .map(|st| crate::io::plot::Bars {
+            name: st.to_string(),
+            points: rows
+                .iter()
+                .filter(|&&i| r.setting[i] == st)
+                .map(|&i| {
+                    let c =
+                        categories.iter().position(|c| *c == format!("{} {}", r.task[i], r.target[i])).expect("listed");
+                    let e = if r.stderr[i].is_finite() { r.stderr[i] / r.paper[i] } else { 0.0 };
+                    (c, r.ratio[i], e)
+                })
+                .collect(),
+        })
+        .collect();
+    crate::io::plot::error_bars(
+        path,
+        &format!("{experiment}: test MSE / paper (Table 1)"),
+        &categories,
+        "ratio to the paper",
+        &series,
+        1.0,
+    )?;
+    Ok(true)
+}
