@@ -189,6 +189,51 @@ pub fn nfq_bench(transitions: usize, epochs: usize, rounds: usize) -> Result<Str
     ))
 }
 
+/// KNN-MSE on `rows` random states of `dims` dimensions (3 target dimensions): the probe's
+/// k-d tree against a brute-force search over all pairs, alternated; both must agree.
+pub fn knn_bench(rows: usize, dims: usize, k: usize, rounds: usize) -> Result<String> {
+    use rand::{Rng, SeedableRng};
+    anyhow::ensure!(rows > k && k >= 1 && rounds >= 1 && dims >= 1, "need rows > k >= 1, dims >= 1, rounds >= 1");
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let s: Vec<f64> = (0..rows * dims).map(|_| rng.random::<f64>()).collect();
+    let y: Vec<f64> = (0..rows * 3).map(|_| rng.random::<f64>()).collect();
+    let brute = || {
+        let mut total = 0.0;
+        let mut dist: Vec<(f64, usize)> = Vec::with_capacity(rows);
+        for i in 0..rows {
+            dist.clear();
+            dist.extend(
+                (0..rows)
+                    .filter(|&j| j != i)
+                    .map(|j| ((0..dims).map(|c| (s[i * dims + c] - s[j * dims + c]).powi(2)).sum::<f64>(), j)),
+            );
+            dist.select_nth_unstable_by(k - 1, |a, b| a.0.total_cmp(&b.0));
+            for &(_, j) in &dist[..k] {
+                total += (0..3).map(|c| (y[i * 3 + c] - y[j * 3 + c]).powi(2)).sum::<f64>() / k as f64;
+            }
+        }
+        total / rows as f64
+    };
+    let (mut tree_s, mut brute_s) = (Vec::new(), Vec::new());
+    let (mut a, mut b) = (0.0, 0.0);
+    for _ in 0..rounds {
+        let t = Instant::now();
+        a = crate::stages::probe::knn_mse(&s, dims, &y, 3, k)?;
+        tree_s.push(t.elapsed().as_secs_f64());
+        let t = Instant::now();
+        b = brute();
+        brute_s.push(t.elapsed().as_secs_f64());
+    }
+    anyhow::ensure!((a - b).abs() <= 1e-9 * b.abs(), "k-d tree {a} and brute force {b} disagree");
+    let (tree, brute) = (crate::stats::median(tree_s), crate::stats::median(brute_s));
+    Ok(format!(
+        "knn-mse, {rows} rows x {dims} dims, k = {k}: k-d tree {:.2} ms, brute force {:.2} ms (median of {rounds}, alternated): {:.1}x\n",
+        1e3 * tree,
+        1e3 * brute,
+        brute / tree
+    ))
+}
+
 /// Import throughput: a ROS 2 bag (cdr `sensor_msgs/msg/CompressedImage` JPEG frames of
 /// `width` x `height` and `std_msgs/msg/Float64` actions at 20 Hz) imported to `size` px
 /// frames: read, align, decode, crop, resize, write the dataset. Median over `rounds`.

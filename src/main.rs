@@ -351,6 +351,22 @@ enum BenchCmd {
         #[arg(long, default_value_t = 5)]
         rounds: usize,
     },
+    /// KNN-MSE (the probe's) through the k-d tree against the brute-force O(n^2) search it
+    /// replaced, alternated, on random states.
+    Knn {
+        /// Rows (test samples); the pendulum's test split has 1,900.
+        #[arg(long, default_value_t = 1900)]
+        rows: usize,
+        /// State dimensions ([s_p; s_v]: 10 for the paper's k = 5).
+        #[arg(long, default_value_t = 10)]
+        dims: usize,
+        /// Neighbours.
+        #[arg(long, default_value_t = 5)]
+        k: usize,
+        /// Timed rounds of each; the median is reported.
+        #[arg(long, default_value_t = 5)]
+        rounds: usize,
+    },
     /// Training-step throughput (forward + backward + Adam) in images/s and GFLOP/s.
     Train {
         /// Image side in pixels.
@@ -531,6 +547,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Bench(BenchCmd::Train { size, steps, batch, alpha }) => {
             print!("{}", pve::bench::train_bench(size, steps, batch, alpha)?);
+            Ok(())
+        }
+        Command::Bench(BenchCmd::Knn { rows, dims, k, rounds }) => {
+            print!("{}", pve::bench::knn_bench(rows, dims, k, rounds)?);
             Ok(())
         }
         Command::Bench(BenchCmd::Nfq { transitions, epochs, rounds }) => {
