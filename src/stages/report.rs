@@ -289,8 +289,9 @@ fn paired(long: &LazyFrame, variants: &[VariantInfo]) -> Result<DataFrame> {
         parts.push(
             side(&a, "a")
                 .join(side(&b, "b"), on.clone(), on, args)
-                // A run both settings share (a training under two probe settings) is no pair.
-                .filter(col("run_a").neq(col("run_b")))
+                // A run both settings share (a training under two probe settings) is no pair, nor
+                // are equal figures (the true-state probe, whatever the training weights).
+                .filter(col("run_a").neq(col("run_b")).and(col("a").neq(col("b"))))
                 .with_columns([
                     (col("a") / col("b")).alias("ratio"),
                     col("a").lt(col("b")).cast(DataType::UInt32).alias("a_lower"),
@@ -405,7 +406,8 @@ impl Rows {
     }
     /// `mean ± stderr (min-max)`, or the value alone for one run.
     fn cell(&self, i: usize) -> String {
-        if self.n[i] < 2.0 {
+        // One run, or runs that all gave the same figure (GTC does not depend on the probe seed).
+        if self.n[i] < 2.0 || self.min[i] == self.max[i] {
             return sig(self.mean[i]);
         }
         format!("{} ± {} ({}-{})", sig(self.mean[i]), sig(self.stderr[i]), sig(self.min[i]), sig(self.max[i]))
@@ -566,8 +568,8 @@ fn markdown(ctx: &Ctx, table: &DataFrame, pairs: &DataFrame) -> Result<String> {
         let _ = writeln!(
             s,
             "## Paired comparisons\n\nSettings that differ in one key (or the only two settings), runs paired \
-             on equal seeds (runs both share left out): the mean of a / b over the pairs, and in how many pairs \
-             a is lower.\n\n| key: a vs b | encoder | metric | target | pairs | mean a / b | a lower |\n| --- | --- | --- | --- | --- | --- | --- |"
+             on equal seeds (shared runs and equal figures left out): the mean of a / b over the pairs, and in how \
+             many pairs a is lower.\n\n| key: a vs b | encoder | metric | target | pairs | mean a / b | a lower |\n| --- | --- | --- | --- | --- | --- | --- |"
         );
         for i in 0..pairs.height() {
             let _ = writeln!(
