@@ -442,6 +442,11 @@ fn the_report_aggregates_every_variant_over_seeds() {
         !out.status.success() && err.contains("stage report needs probe@") && err.contains("not up to date"),
         "{err}"
     );
+    // --variant runs that variant's stages, not the report over all of them.
+    let one =
+        run_actions(&e, &["--variant", "train.seed=0", "--variant", "probe.seed=0", "--variant", "probe.hidden=32"]);
+    assert_eq!(ran(&one).len(), 7, "{one:?}");
+    assert!(!ran(&one).contains(&"report"));
     let all = run_actions(&e, &[]);
     assert_eq!(all.last().unwrap(), &("report".to_string(), "ran".to_string()));
 

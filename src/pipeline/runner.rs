@@ -154,6 +154,11 @@ impl Runner {
             };
             let mut stack = roots;
             while let Some(r) = stack.pop() {
+                // The report reads every variant: with --variant it is left out (`pve report
+                // --variant` reports on those variants).
+                if !opts.variants.is_empty() && !p.runs[r].stage.gathers().is_empty() {
+                    continue;
+                }
                 if !chosen[r] {
                     chosen[r] = true;
                     if opts.only.is_none() {
