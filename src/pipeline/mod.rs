@@ -91,10 +91,14 @@ impl Pipeline {
         }
         // Built from the file as written, so that errors keep its line numbers.
         let base = build_stages(&file)?;
+        let names: Vec<String> = base.iter().map(|s| s.name().to_string()).collect();
+        let slurm = slurm::SlurmSection::parse(&file.table, &names.iter().map(String::as_str).collect::<Vec<_>>())?;
+        let mut base = Some(base);
         let mut per_variant = Vec::new();
         for settings in sweep::variants(&file)? {
             if settings.is_empty() {
-                per_variant.push((settings, build_stages(&file)?));
+                // Without a sweep the one variant is the file as written.
+                per_variant.push((settings, base.take().expect("one variant without settings")));
                 continue;
             }
             let label = sweep::label(&settings);
@@ -102,13 +106,11 @@ impl Pipeline {
                 .map_err(sweep::without_snippet)
                 .with_context(|| format!("in sweep variant {label}"))?;
             anyhow::ensure!(
-                stages.iter().map(|s| s.name()).eq(base.iter().map(|s| s.name())),
+                stages.iter().map(|s| s.name()).eq(names.iter().map(String::as_str)),
                 "sweep variant {label} has other stages than the pipeline without the sweep"
             );
             per_variant.push((settings, stages));
         }
-        let names: Vec<&str> = base.iter().map(|s| s.name()).collect();
-        let slurm = slurm::SlurmSection::parse(&file.table, &names)?;
         let mut pipeline = plan(name, per_variant);
         pipeline.slurm = slurm;
         Ok(pipeline)

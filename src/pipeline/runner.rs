@@ -305,21 +305,23 @@ impl Runner {
         // An interrupted training resumes from its checkpoint when config, code and inputs are
         // the same (and the stage is not forced).
         let resume = if forced { Resume::Never } else { Resume::Auto };
+        let fingerprints = ctx.fingerprints.clone();
         let summary = stage::commit(run.stage.as_ref(), ctx, Existing::Replace, resume)?;
-        self.write_stamp(run, start, &summary)?;
+        self.write_stamp(run, fingerprints, start, &summary)?;
         Ok(summary)
     }
 
     /// The stamp of a run whose output is complete, written last.
-    fn write_stamp(&self, run: &StageRun, start: Instant, summary: &Summary) -> Result<()> {
+    /// `fingerprints`: the inputs' output fingerprints the run was given (its [`Ctx`]'s).
+    fn write_stamp(
+        &self,
+        run: &StageRun,
+        fingerprints: BTreeMap<String, String>,
+        start: Instant,
+        summary: &Summary,
+    ) -> Result<()> {
         let stage = run.stage.as_ref();
         let out = self.output_dir(&run.id);
-        let mut fingerprints = BTreeMap::new();
-        for (input, &r) in &run.inputs {
-            let id = &self.pipeline.runs[r].id;
-            let stamp = self.read_stamp(id)?.with_context(|| format!("the stamp of input {id} vanished"))?;
-            fingerprints.insert(input.clone(), stamp.fingerprint);
-        }
         let (files, fingerprint) = fingerprint(&out, stage.fingerprint_skips())?;
         let stamp = Stamp {
             stage: run.id.clone(),
@@ -420,7 +422,8 @@ impl Runner {
             std::fs::rename(&work, &out)
                 .with_context(|| format!("cannot rename {} to {}", work.display(), out.display()))?;
             let summary = Summary::line(format!("collected in shards into {}", out.display()));
-            self.write_stamp(run, t, &summary)?;
+            let fingerprints = self.ctx(run, out.clone(), opts)?.fingerprints;
+            self.write_stamp(run, fingerprints, t, &summary)?;
             return Ok(report("ran", t.elapsed().as_secs_f64(), summary.line));
         }
         let summary = self.execute(run, forced, opts).with_context(|| format!("stage {id} failed"))?;
