@@ -1,6 +1,9 @@
 //! Summary statistics shared by the stages: the per-column standardisation statistics of
-//! states (NFQ, the probe, viz), the spread of trials (NFQ's curves), medians (benchmarks) and
-//! streaming value ranges (inspect).
+//! states (NFQ, the probe, viz; a polars aggregation), the spread of trials (NFQ's curves),
+//! medians (benchmarks) and streaming value ranges (inspect).
+
+use anyhow::Result;
+use polars::prelude::{DataType, Expr, LazyFrame, col};
 
 /// Mean of `v` (0 for an empty slice).
 pub fn mean(v: &[f64]) -> f64 {
@@ -29,16 +32,22 @@ pub fn min_max(v: impl IntoIterator<Item = f64>) -> (f64, f64) {
     v.into_iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| (a.min(x), b.max(x)))
 }
 
-/// Mean and population variance of each of the `d` columns over `rows` (two passes: the
-/// mean, then the mean squared deviation from it, both in f64).
-pub fn column_mean_var<'a, T: Copy + Into<f64> + 'a>(
-    rows: impl Iterator<Item = &'a [T]> + Clone,
-    d: usize,
-) -> (Vec<f64>, Vec<f64>) {
-    let n = rows.clone().count().max(1) as f64;
-    let mean: Vec<f64> = (0..d).map(|c| rows.clone().map(|r| r[c].into()).sum::<f64>() / n).collect();
-    let var = (0..d).map(|c| rows.clone().map(|r| (r[c].into() - mean[c]).powi(2)).sum::<f64>() / n).collect();
-    (mean, var)
+/// Per column of `lf` (cast to f64, nulls left out): the mean and the population standard
+/// deviation, in one aggregation.
+pub fn column_mean_std(mut lf: LazyFrame) -> Result<(Vec<f64>, Vec<f64>)> {
+    let names = crate::io::frame::column_names(&mut lf)?;
+    let cast = |n: &String| col(n.as_str()).cast(DataType::Float64);
+    let aggs: Vec<Expr> = names
+        .iter()
+        .flat_map(|n| [cast(n).mean().alias(format!("mean {n}")), cast(n).std(0).alias(format!("std {n}"))])
+        .collect();
+    let row = lf.select(aggs).collect()?;
+    let get = |name: String| -> Result<f64> {
+        Ok(crate::io::frame::floats(&row, &name)?.first().copied().unwrap_or(f64::NAN))
+    };
+    let mean = names.iter().map(|n| get(format!("mean {n}"))).collect::<Result<_>>()?;
+    let std = names.iter().map(|n| get(format!("std {n}"))).collect::<Result<_>>()?;
+    Ok((mean, std))
 }
 
 /// Count, mean, std, min and max of a stream of values in one pass (for data too large to
@@ -79,13 +88,20 @@ impl Moments {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use polars::prelude::{IntoLazy, df};
 
     #[test]
     fn column_statistics_of_a_known_table() {
-        let rows = [1.0f32, 10.0, 3.0, 10.0, 5.0, 10.0];
-        let (m, v) = column_mean_var(rows.chunks(2), 2);
+        let df = df!("a" => [1.0f64, 3.0, 5.0], "b" => [10.0f32, 10.0, 10.0]).unwrap();
+        let (m, s) = column_mean_std(df.lazy()).unwrap();
         assert_eq!(m, [3.0, 10.0]);
-        assert!((v[0] - 8.0 / 3.0).abs() < 1e-12 && v[1] == 0.0, "{v:?}");
+        assert!((s[0] - (8.0f64 / 3.0).sqrt()).abs() < 1e-12 && s[1] == 0.0, "{s:?}");
+    }
+
+    #[test]
+    fn nulls_are_left_out_of_the_column_statistics() {
+        let (m, s) = column_mean_std(df!("v" => [None, Some(2.0f32), Some(4.0)]).unwrap().lazy()).unwrap();
+        assert_eq!((m[0], s[0]), (3.0, 1.0));
     }
 
     #[test]
@@ -103,9 +119,9 @@ mod tests {
     fn streaming_moments_match_the_two_pass_ones() {
         let v: Vec<f64> = (0..100).map(|i| (i as f64 * 0.37).sin()).collect();
         let m = Moments::of(v.iter().copied());
-        let (mean2, var2) = column_mean_var(v.chunks(1), 1);
+        let (mean2, std2) = column_mean_std(df!("v" => &v).unwrap().lazy()).unwrap();
         assert_eq!(m.n, 100);
-        assert!((m.mean() - mean2[0]).abs() < 1e-12 && (m.std() - var2[0].sqrt()).abs() < 1e-9);
+        assert!((m.mean() - mean2[0]).abs() < 1e-12 && (m.std() - std2[0]).abs() < 1e-9);
         assert_eq!((m.min, m.max), min_max(v.iter().copied()));
     }
 }

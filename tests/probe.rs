@@ -33,13 +33,14 @@ fn probe_recovers_a_linear_map_and_not_noise() {
     };
     let (s_tr, y_tr) = draw(n_tr, &mut rng);
     let (s_te, y_te) = draw(n_te, &mut rng);
-    let r = probe::probe_states(&quick_cfg(), "linear", &s_tr, &y_tr, &s_te, &y_te, ds, dy).unwrap();
+    let split = |s: &[f64], y: &[f64]| probe::Split::from_row_major(s, ds, y, dy).unwrap();
+    let r = probe::probe_states(&quick_cfg(), "linear", &split(&s_tr, &y_tr), &split(&s_te, &y_te)).unwrap();
     assert!(r.mse.iter().all(|&m| m < 0.01), "linear+noise map: test MSE {:?}", r.mse);
 
     // Targets independent of the states: nothing to learn, MSE near the target variance (1).
     let noise_tr: Vec<f64> = (0..n_tr * dy).map(|_| rng.random_range(-1.0..1.0)).collect();
     let noise_te: Vec<f64> = (0..n_te * dy).map(|_| rng.random_range(-1.0..1.0)).collect();
-    let r = probe::probe_states(&quick_cfg(), "noise", &s_tr, &noise_tr, &s_te, &noise_te, ds, dy).unwrap();
+    let r = probe::probe_states(&quick_cfg(), "noise", &split(&s_tr, &noise_tr), &split(&s_te, &noise_te)).unwrap();
     assert!(r.mse.iter().all(|&m| m > 0.8), "noise targets: test MSE {:?}", r.mse);
     assert!(r.gtc.iter().all(|&g| g < 0.2), "noise GTC {:?}", r.gtc);
 }
@@ -113,6 +114,57 @@ fn encode_writes_one_row_per_frame_with_the_documented_columns() {
 }
 
 #[test]
+fn encode_tables_are_read_by_column_name() {
+    use polars::prelude::*;
+    let tmp = tempfile::tempdir().unwrap();
+    let args = CollectArgs { episodes: 2, steps: 5, size: 16, seed: 3, ..CollectArgs::new(Task::Pendulum) };
+    let data = tmp.path().join("d");
+    collect::collect(&args, &data, &CollectOptions { workers: 1, shard: None, progress: false }).unwrap();
+    let episodes = pve::data::dataset::Dataset::open(&data).unwrap().read_all().unwrap();
+    let enc = Encoder::new(EncoderShape { image_size: 16, state_dim: 2 }, 1, DType::F32, &Device::Cpu).unwrap();
+    let e = encode::encode_episodes(&enc, 10.0, Task::Pendulum, &episodes).unwrap();
+    let path = tmp.path().join("t.parquet");
+    encode::write(&path, &e, &[]).unwrap();
+    let table = pve::io::frame::scan(&path).unwrap().collect().unwrap();
+    // Another writer's column order: the same table.
+    let shuffled = tmp.path().join("shuffled.parquet");
+    let order = ["theta_dot", "v_1", "reward", "p_1", "step", "action_0", "v_0", "episode", "p_0"];
+    let rest: Vec<String> =
+        table.get_column_names().iter().map(|n| n.to_string()).filter(|n| !order.contains(&n.as_str())).collect();
+    let reordered = table.select(order.iter().map(|s| s.to_string()).chain(rest)).unwrap();
+    pve::io::frame::write(&shuffled, &reordered, &[]).unwrap();
+    let back = encode::read(&shuffled).unwrap();
+    assert_eq!((back.k, &back.episode, &back.step, &back.p, &back.reward), (e.k, &e.episode, &e.step, &e.p, &e.reward));
+    for (name, v) in &e.columns {
+        assert_eq!(back.column(name).unwrap(), v.as_slice(), "column {name}");
+    }
+    // The probe's rows: every frame but an episode's first, its states and targets by name.
+    let targets: Vec<String> = ["cos_theta", "theta_dot"].map(String::from).to_vec();
+    let split = probe::Split::read(&shuffled, &targets).unwrap();
+    assert_eq!(split.states.get_column_names(), ["p_0", "p_1", "v_0", "v_1"]);
+    assert_eq!((split.states.height(), split.targets.width()), (2 * 4, 2));
+    let want: Vec<f64> = (0..e.len()).filter(|&i| e.step[i] > 0).map(|i| e.column("theta_dot").unwrap()[i]).collect();
+    assert_eq!(pve::io::frame::floats(&split.targets, "theta_dot").unwrap(), want);
+
+    // Bad tables: errors name the file and the column.
+    let bad = |df: DataFrame| {
+        let p = tmp.path().join("bad.parquet");
+        pve::io::frame::write(&p, &df, &[]).unwrap();
+        format!("{:#}", encode::read(&p).unwrap_err())
+    };
+    let err = bad(table.drop("v_1").unwrap());
+    assert!(err.contains("bad.parquet") && err.contains("'v_1' missing"), "{err}");
+    let err = bad(table.clone().lazy().with_column(col("episode").cast(DataType::Float64)).collect().unwrap());
+    assert!(err.contains("'episode' has type f64, expected u32"), "{err}");
+    let err = bad(table.clone().lazy().with_column(lit("x").alias("qpos_0")).collect().unwrap());
+    assert!(err.contains("'qpos_0' has type str, expected a float"), "{err}");
+    let err = bad(table.select(["episode", "step"]).unwrap());
+    assert!(err.contains("no column 'p_0'"), "{err}");
+    let err = format!("{:#}", probe::Split::read(&path, &["ball_x".to_string()]).unwrap_err());
+    assert!(err.contains("t.parquet") && err.contains("'ball_x' missing"), "{err}");
+}
+
+#[test]
 fn regressor_gradients_match_candle_autograd() {
     use candle_core::{Tensor, Var};
     use pve::model::mlp::Mlp;
@@ -169,18 +221,14 @@ fn probe_steps_count_adam_steps() {
     let cfg = ProbeConfig { batch_size: 64, hidden: 32, ..Default::default() };
     let fit = |c: ProbeConfig| probe::regress(&c, &x, &y, &x, d, 1).unwrap();
     // 10 mini-batches an epoch.
-    assert_eq!(fit(ProbeConfig { epochs: 3, ..cfg.clone() }), fit(ProbeConfig { steps: Some(30), ..cfg.clone() }));
-    assert_ne!(
-        fit(ProbeConfig { steps: Some(25), ..cfg.clone() }),
-        fit(ProbeConfig { steps: Some(30), ..cfg.clone() })
-    );
+    assert_eq!(fit(ProbeConfig { epochs: 3, ..cfg.clone() }), fit(ProbeConfig { steps: 30, ..cfg.clone() }));
+    assert_ne!(fit(ProbeConfig { steps: 25, ..cfg.clone() }), fit(ProbeConfig { steps: 30, ..cfg.clone() }));
     let err = |p: Vec<f64>| probe::mse(&p, &y, 1)[0];
-    let (few, many) = (
-        err(fit(ProbeConfig { steps: Some(20), ..cfg.clone() })),
-        err(fit(ProbeConfig { epochs: 100, ..cfg.clone() })),
-    );
+    let (few, many) =
+        (err(fit(ProbeConfig { steps: 20, ..cfg.clone() })), err(fit(ProbeConfig { epochs: 100, ..cfg.clone() })));
     assert!(many < few / 2.0, "100 epochs {many} vs 20 steps {few}");
-    assert!(ProbeConfig { steps: Some(0), ..cfg }.validate().is_err());
+    // 0 is the epochs reading.
+    assert_eq!(fit(ProbeConfig { epochs: 3, steps: 0, ..cfg.clone() }), fit(ProbeConfig { epochs: 3, ..cfg }));
 }
 
 #[test]

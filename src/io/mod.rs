@@ -1,7 +1,8 @@
-//! File output shared by every stage: atomic writes, Parquet, safetensors, PNG images and
+//! File input and output shared by the stages: atomic writes, Parquet (arrow-rs and polars), safetensors, PNG images and
 //! figures.
 
 pub mod atomic;
+pub mod frame;
 pub mod parquet;
 pub mod plot;
 pub mod png;

@@ -9,7 +9,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{Context, Result, ensure};
-use arrow_array::{Array, ArrayRef, Float32Array, Float64Array, RecordBatch, UInt32Array};
+use arrow_array::{ArrayRef, Float32Array, Float64Array, RecordBatch, UInt32Array};
 use candle_core::{DType, Device, Tensor};
 use sha2::{Digest, Sha256};
 
@@ -133,49 +133,59 @@ pub fn write(path: &Path, e: &Encoded, metadata: &[(String, String)]) -> Result<
     crate::io::parquet::write_parquet(path, &RecordBatch::try_from_iter(cols)?, metadata)
 }
 
-/// Reads a split written by [`write`].
-pub fn read(path: &Path) -> Result<Encoded> {
-    use arrow_array::cast::AsArray;
-    use arrow_array::types::{Float32Type, Float64Type, UInt32Type};
-    let ctx = || format!("{}: not a pve encode table", path.display());
-    let file = std::fs::File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
-    let reader =
-        parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file).with_context(ctx)?.build()?;
-    let batches: Vec<RecordBatch> = reader.collect::<Result<_, _>>().with_context(ctx)?;
-    let batch = arrow_select::concat::concat_batches(&batches.first().with_context(ctx)?.schema(), &batches)?;
-    let schema = batch.schema();
-    let col = |name: &str| batch.column_by_name(name).with_context(|| format!("{}: column '{name}' missing", ctx()));
-    fn typed<'a, T: arrow_array::types::ArrowPrimitiveType>(
-        a: &'a ArrayRef,
-        name: &str,
-    ) -> Result<&'a arrow_array::PrimitiveArray<T>> {
-        a.as_primitive_opt::<T>()
-            .with_context(|| format!("column '{name}' has type {}, expected {}", a.data_type(), T::DATA_TYPE))
-    }
-    let k = schema.fields().iter().filter(|f| f.name().starts_with("p_")).count();
-    let mut e = Encoded {
-        k,
-        episode: typed::<UInt32Type>(col("episode")?, "episode")?.values().to_vec(),
-        step: typed::<UInt32Type>(col("step")?, "step")?.values().to_vec(),
-        reward: typed::<Float64Type>(col("reward")?, "reward")?.values().to_vec(),
-        ..Default::default()
-    };
-    let n = e.episode.len();
-    e.p = vec![0.0; n * k];
-    e.v = vec![0.0; n * k];
+/// The number k of position columns `p_0 .. p_{k-1}` of an encode table (with as many
+/// `v_*`), from its column names.
+pub fn state_dim(path: &Path, names: &[String]) -> Result<usize> {
+    let k = (0..).take_while(|d| names.contains(&format!("p_{d}"))).count();
+    ensure!(k > 0, "{}: no column 'p_0': not a pve encode table", path.display());
     for d in 0..k {
-        let p = typed::<Float32Type>(col(&format!("p_{d}"))?, "p")?;
-        let v = typed::<Float32Type>(col(&format!("v_{d}"))?, "v")?;
+        let v = format!("v_{d}");
+        ensure!(names.contains(&v), "{}: column '{v}' missing (there is a p_{d})", path.display());
+    }
+    Ok(k)
+}
+
+/// Reads a split written by [`write`], every column by its name: the state columns, the
+/// fixed ones, and every other column as a named f64 column (in file order).
+pub fn read(path: &Path) -> Result<Encoded> {
+    use polars::prelude::DataType;
+    let mut lf = crate::io::frame::scan(path)?;
+    let names =
+        crate::io::frame::column_names(&mut lf).with_context(|| format!("{}: not a Parquet table", path.display()))?;
+    let k = state_dim(path, &names)?;
+    let df = lf.collect().with_context(|| format!("cannot read {}", path.display()))?;
+    let ctx = |name: &str| format!("{}: column '{name}'", path.display());
+    let ids = |name: &str| -> Result<Vec<u32>> {
+        let c = df.column(name).with_context(|| format!("{} missing", ctx(name)))?;
+        ensure!(c.dtype() == &DataType::UInt32, "{} has type {}, expected u32", ctx(name), c.dtype());
+        ensure!(c.null_count() == 0, "{} has nulls", ctx(name));
+        Ok(c.u32()?.into_no_null_iter().collect())
+    };
+    let floats = |name: &str| -> Result<Vec<f64>> {
+        let c = df.column(name).with_context(|| format!("{} missing", ctx(name)))?;
+        ensure!(c.dtype().is_float(), "{} has type {}, expected a float", ctx(name), c.dtype());
+        crate::io::frame::floats(&df, name)
+    };
+    let (episode, step, reward) = (ids("episode")?, ids("step")?, floats("reward")?);
+    let n = episode.len();
+    let (mut p, mut v) = (vec![0.0f32; n * k], vec![0.0f32; n * k]);
+    for d in 0..k {
+        let (pd, vd) = (floats(&format!("p_{d}"))?, floats(&format!("v_{d}"))?);
         for i in 0..n {
-            e.p[i * k + d] = p.value(i);
-            e.v[i * k + d] = if v.is_null(i) { f32::NAN } else { v.value(i) };
+            p[i * k + d] = pd[i] as f32;
+            v[i * k + d] = vd[i] as f32;
         }
     }
-    let fixed = 3 + 2 * k; // episode, step, p_*, v_*, reward
-    for f in schema.fields().iter().skip(fixed) {
-        e.columns.push((f.name().clone(), typed::<Float64Type>(col(f.name())?, f.name())?.values().to_vec()));
-    }
-    Ok(e)
+    let fixed = |name: &str| {
+        ["episode", "step", "reward"].contains(&name)
+            || name
+                .strip_prefix(['p', 'v'])
+                .and_then(|r| r.strip_prefix('_'))
+                .and_then(|r| r.parse::<usize>().ok())
+                .is_some_and(|d| d < k)
+    };
+    let columns = names.iter().filter(|n| !fixed(n)).map(|n| Ok((n.clone(), floats(n)?))).collect::<Result<_>>()?;
+    Ok(Encoded { k, episode, step, p, v, reward, columns })
 }
 
 /// The `pve` key-value metadata of an encode table (encoder, split, model_sha256, ...).

@@ -12,10 +12,9 @@
 use std::collections::BTreeMap;
 use std::fmt::Write;
 use std::path::Path;
-use std::sync::Arc;
 
 use anyhow::{Context, Result, bail, ensure};
-use arrow_array::{ArrayRef, Float64Array, RecordBatch, StringArray, UInt64Array};
+use polars::prelude::*;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -24,7 +23,10 @@ use crate::data::task::{Task, TaskInfo};
 use crate::model::adam::MlpAdam;
 use crate::model::mlp::{Activation, Mlp};
 use crate::stage::{Ctx, PipelineFile, Stage, Summary};
-use crate::stages::encode::{self, Encoded};
+use crate::stages::encode;
+
+/// The metrics table probe writes.
+pub const METRICS: &str = "metrics.parquet";
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -33,13 +35,18 @@ pub struct ProbeConfig {
     pub hidden: usize,
     pub layers: usize,
     pub epochs: usize,
-    /// Train for this many Adam steps (mini-batches) instead of `epochs` passes.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub steps: Option<usize>,
+    /// Train for this many Adam steps (mini-batches) instead of `epochs` passes; 0 (the
+    /// default) trains for `epochs`. A number either way, so a sweep can compare the readings.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub steps: usize,
     pub batch_size: usize,
     pub learning_rate: f64,
     /// k of KNN-MSE.
     pub knn_k: usize,
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 impl ProbeConfig {
@@ -48,7 +55,6 @@ impl ProbeConfig {
         ensure!(self.epochs >= 1 && self.batch_size >= 1, "probe.epochs and probe.batch_size must be at least 1");
         ensure!(self.learning_rate > 0.0 && self.learning_rate.is_finite(), "probe.learning_rate must be positive");
         ensure!(self.knn_k >= 1, "probe.knn_k must be at least 1");
-        ensure!(self.steps != Some(0), "probe.steps must be at least 1 (or left out: train for probe.epochs)");
         Ok(())
     }
 }
@@ -60,7 +66,7 @@ impl Default for ProbeConfig {
             hidden: 256,
             layers: 3,
             epochs: 200,
-            steps: None,
+            steps: 0,
             batch_size: 256,
             learning_rate: 1e-3,
             knn_k: 5,
@@ -68,14 +74,31 @@ impl Default for ProbeConfig {
     }
 }
 
-/// Column-wise mean and std (std floored so constant columns do not divide by zero).
-fn stats(x: &[f64], d: usize) -> (Vec<f64>, Vec<f64>) {
-    let (mean, var) = crate::stats::column_mean_var(x.chunks(d), d);
-    (mean, var.into_iter().map(|v| v.sqrt().max(1e-8)).collect())
+/// Standardisation with a training split's statistics: per column (x - mean) / std, the std
+/// floored so a constant column does not divide by zero.
+struct Standardise {
+    names: Vec<String>,
+    mean: Vec<f64>,
+    std: Vec<f64>,
 }
 
-fn normalise(x: &[f64], d: usize, (mean, std): &(Vec<f64>, Vec<f64>)) -> Vec<f64> {
-    x.chunks(d).flat_map(|r| r.iter().enumerate().map(|(c, v)| (v - mean[c]) / std[c]).collect::<Vec<_>>()).collect()
+impl Standardise {
+    fn fit(df: &DataFrame) -> Result<Standardise> {
+        let (mean, std) = crate::stats::column_mean_std(df.clone().lazy())?;
+        let names = df.get_column_names().iter().map(|n| n.to_string()).collect();
+        Ok(Standardise { names, mean, std: std.into_iter().map(|s| s.max(1e-8)).collect() })
+    }
+
+    /// `df` standardised, row-major.
+    fn apply(&self, df: &DataFrame) -> Result<Vec<f64>> {
+        let exprs: Vec<Expr> = (0..self.names.len())
+            .map(|c| {
+                let n = self.names[c].as_str();
+                ((col(n).cast(DataType::Float64) - lit(self.mean[c])) / lit(self.std[c])).alias(n)
+            })
+            .collect();
+        crate::io::frame::row_major(&df.clone().lazy().select(exprs).collect()?)
+    }
 }
 
 /// An MLP regressor trained with Adam on MSE; returns test predictions (n_test x d_out).
@@ -102,8 +125,8 @@ pub fn regress(
     let (mut xb, mut yb) = (Vec::with_capacity(bs * d_in), Vec::with_capacity(bs * d_out));
     // `steps` set: epochs until that many mini-batches, the last one cut short.
     let (epochs, mut steps_left) = match cfg.steps {
-        Some(s) => (s.div_ceil(n.div_ceil(bs)), s),
-        None => (cfg.epochs, usize::MAX),
+        0 => (cfg.epochs, usize::MAX),
+        s => (s.div_ceil(n.div_ceil(bs)), s),
     };
     let mut scratch = crate::model::mlp::Scratch::default();
     for epoch in 0..epochs {
@@ -201,22 +224,40 @@ fn nearest(s: &[f64], ds: usize, k: usize) -> Result<Vec<usize>> {
     dispatch!(1 2 3 4 5 6 7 8 9 10 11 12 13 14 15 16 17 18 19 20 21 22 23 24 25 26 27 28 29 30 31 32)
 }
 
-/// Rows usable for probing: those with a velocity (every step but an episode's first).
-/// Returns (states n x 2k, true targets n x t).
-fn rows(e: &Encoded, targets: &[String]) -> Result<(Vec<f64>, Vec<f64>)> {
-    let cols: Vec<&[f64]> = targets
-        .iter()
-        .map(|t| e.column(t).with_context(|| format!("encode table lacks column '{t}'")))
-        .collect::<Result<_>>()?;
-    let (mut s, mut y) = (Vec::new(), Vec::new());
-    for i in 0..e.len() {
-        if e.step[i] == 0 {
-            continue;
+/// One split of one representation: a row per frame, its states and its true targets.
+#[derive(Clone, Debug)]
+pub struct Split {
+    pub states: DataFrame,
+    pub targets: DataFrame,
+}
+
+impl Split {
+    /// The rows the probe uses from an encode table, read by column name: every frame with a
+    /// velocity (all but an episode's first), its states [p; v] and the task's targets.
+    pub fn read(path: &Path, targets: &[String]) -> Result<Split> {
+        let mut lf = crate::io::frame::scan(path)?;
+        let names = crate::io::frame::column_names(&mut lf)?;
+        let k = encode::state_dim(path, &names)?;
+        for t in targets.iter().chain(["step".to_string()].iter()) {
+            ensure!(names.contains(t), "{}: column '{t}' missing (the task's targets are {targets:?})", path.display());
         }
-        s.extend(e.p[i * e.k..(i + 1) * e.k].iter().chain(&e.v[i * e.k..(i + 1) * e.k]).map(|&v| v as f64));
-        y.extend(cols.iter().map(|c| c[i]));
+        let states: Vec<String> = ["p", "v"].iter().flat_map(|x| (0..k).map(move |d| format!("{x}_{d}"))).collect();
+        let df = lf
+            .filter(col("step").gt(lit(0u32)))
+            .select(states.iter().chain(targets).map(|c| col(c.as_str())).collect::<Vec<_>>())
+            .collect()
+            .map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))?;
+        Ok(Split { states: df.select(states)?, targets: df.select(targets.iter().map(String::as_str))? })
     }
-    Ok((s, y))
+
+    /// A split from row-major matrices: n x `ds` states and n x `dy` targets.
+    pub fn from_row_major(states: &[f64], ds: usize, targets: &[f64], dy: usize) -> Result<Split> {
+        let names = |x: &str, d: usize| (0..d).map(|i| format!("{x}_{i}")).collect::<Vec<_>>();
+        Ok(Split {
+            states: crate::io::frame::from_row_major(states, &names("s", ds))?,
+            targets: crate::io::frame::from_row_major(targets, &names("y", dy))?,
+        })
+    }
 }
 
 /// One probed representation's results.
@@ -228,25 +269,25 @@ pub struct ProbeResult {
     pub knn_mse: f64,
 }
 
-/// Probes one representation: regression test MSE, GTC and KNN-MSE on the test split.
-pub fn probe_states(
-    cfg: &ProbeConfig,
-    name: &str,
-    s_tr: &[f64],
-    y_tr: &[f64],
-    s_te: &[f64],
-    y_te: &[f64],
-    ds: usize,
-    dy: usize,
-) -> Result<ProbeResult> {
-    let (sx, sy) = (stats(s_tr, ds), stats(y_tr, dy));
-    let (xn_tr, xn_te) = (normalise(s_tr, ds, &sx), normalise(s_te, ds, &sx));
-    let (yn_tr, yn_te) = (normalise(y_tr, dy, &sy), normalise(y_te, dy, &sy));
+/// Probes one representation: regression test MSE, GTC and KNN-MSE on the test split. States
+/// and targets are standardised with the training split's statistics.
+pub fn probe_states(cfg: &ProbeConfig, name: &str, train: &Split, test: &Split) -> Result<ProbeResult> {
+    let (ds, dy) = (train.states.width(), train.targets.width());
+    ensure!(
+        test.states.width() == ds && test.targets.width() == dy,
+        "probe {name}: the test split has {} states and {} targets, the training split {ds} and {dy}",
+        test.states.width(),
+        test.targets.width()
+    );
+    let (sx, sy) = (Standardise::fit(&train.states)?, Standardise::fit(&train.targets)?);
+    let (xn_tr, xn_te) = (sx.apply(&train.states)?, sx.apply(&test.states)?);
+    let (yn_tr, yn_te) = (sy.apply(&train.targets)?, sy.apply(&test.targets)?);
     let pred = regress(cfg, &xn_tr, &yn_tr, &xn_te, ds, dy)?;
+    let (s_te, y_te) = (crate::io::frame::row_major(&test.states)?, crate::io::frame::row_major(&test.targets)?);
     Ok(ProbeResult {
         encoder: name.into(),
         mse: mse(&pred, &yn_te, dy),
-        gtc: gtc(s_te, ds, y_te, dy),
+        gtc: gtc(&s_te, ds, &y_te, dy),
         knn_mse: knn_mse(&xn_te, ds, &yn_te, dy, cfg.knn_k)?,
     })
 }
@@ -314,71 +355,66 @@ pub fn probe(encode_dir: &Path, out: &Path, cfg: &ProbeConfig) -> Result<ProbeRe
     let task = encode::task_of(&meta)?;
     let camera = meta["camera"].as_str().unwrap_or_default().to_string();
     let targets = task.targets.clone();
-    let dy = targets.len();
-    // Per representation: (name, states train, targets train, states test, targets test, dim).
+    // Per representation: (name, training split, test split).
     let mut inputs = Vec::new();
     for name in encode::ENCODERS {
-        let tr = encode::read(&encode_dir.join(format!("{name}_train.parquet")))?;
-        let te = encode::read(&encode_dir.join(format!("{name}_test.parquet")))?;
-        let (s_tr, y_tr) = rows(&tr, &targets)?;
-        let (s_te, y_te) = rows(&te, &targets)?;
-        inputs.push((name.to_string(), s_tr, y_tr, s_te, y_te, 2 * tr.k));
+        let split = |s: &str| Split::read(&encode_dir.join(format!("{name}_{s}.parquet")), &targets);
+        inputs.push((name.to_string(), split("train")?, split("test")?));
     }
     // The sanity row: the true state itself as the representation (should be near zero).
-    let (_, _, y_tr, _, y_te, _) = inputs.first().context("no encoded tables")?;
-    let (y_tr, y_te) = (y_tr.clone(), y_te.clone());
-    inputs.push(("true_state".into(), y_tr.clone(), y_tr, y_te.clone(), y_te, dy));
+    let (_, tr, te) = inputs.first().context("no encoded tables")?;
+    let truth = |s: &Split| Split { states: s.targets.clone(), targets: s.targets.clone() };
+    let (tr, te) = (truth(tr), truth(te));
+    inputs.push(("true_state".into(), tr, te));
     // Each regressor runs on one thread of its own (results do not depend on scheduling).
     let results: Vec<ProbeResult> = std::thread::scope(|scope| {
-        let handles: Vec<_> = inputs
-            .iter()
-            .map(|(name, s_tr, y_tr, s_te, y_te, ds)| {
-                scope.spawn(move || probe_states(cfg, name, s_tr, y_tr, s_te, y_te, *ds, dy))
-            })
-            .collect();
+        let handles: Vec<_> =
+            inputs.iter().map(|(name, tr, te)| scope.spawn(move || probe_states(cfg, name, tr, te))).collect();
         handles.into_iter().map(|h| h.join().expect("probe thread panicked")).collect::<Result<_>>()
     })?;
 
     std::fs::create_dir_all(out)?;
-    let mut rows_: Vec<(String, String, f64, String)> = Vec::new();
-    for r in &results {
-        for (j, t) in targets.iter().enumerate() {
-            rows_.push((t.clone(), "test_mse".into(), r.mse[j], r.encoder.clone()));
-            rows_.push((t.clone(), "gtc".into(), r.gtc[j], r.encoder.clone()));
-        }
-        rows_.push(("all".into(), "gtc_mean".into(), r.gtc.iter().sum::<f64>() / dy as f64, r.encoder.clone()));
-        rows_.push(("all".into(), "knn_mse".into(), r.knn_mse, r.encoder.clone()));
-    }
-    let col = |f: &dyn Fn(&(String, String, f64, String)) -> String| -> ArrayRef {
-        Arc::new(StringArray::from_iter_values(rows_.iter().map(f)))
-    };
-    let batch = RecordBatch::try_from_iter([
-        ("target", col(&|r| r.0.clone())),
-        ("metric", col(&|r| r.1.clone())),
-        ("value", Arc::new(Float64Array::from_iter_values(rows_.iter().map(|r| r.2))) as ArrayRef),
-        ("encoder", col(&|r| r.3.clone())),
-        ("seed", Arc::new(UInt64Array::from_iter_values(rows_.iter().map(|_| cfg.seed))) as ArrayRef),
-        ("task", col(&|_| task.name.clone())),
-        ("camera", col(&|_| camera.clone())),
-        // The paper's Table 1 figure for the trained encoder's test MSE, where it has one.
-        (
-            "paper",
-            Arc::new(
-                rows_
-                    .iter()
-                    .map(|r| match (r.1.as_str(), r.3.as_str(), task.builtin) {
-                        ("test_mse", "trained", Some(b)) => paper_mse(b, &camera, &r.0),
-                        _ => None,
-                    })
-                    .collect::<Float64Array>(),
-            ) as ArrayRef,
-        ),
-    ])?;
+    let table = metrics_table(&results, &targets, &task, &camera, cfg.seed)?;
     let provenance = serde_json::json!({ "probe": cfg, "encode": meta, "versions": crate::versions() }).to_string();
-    crate::io::parquet::write_parquet(&out.join("metrics.parquet"), &batch, &[("pve".into(), provenance)])?;
+    crate::io::frame::write(&out.join(METRICS), &table, &[("pve".into(), provenance)])?;
     let markdown = report(&task, &camera, &targets, &results, cfg);
     crate::io::atomic::write_bytes(&out.join("report.md"), &markdown)?;
     Ok(ProbeReport { results, targets, markdown })
+}
+
+/// The long metrics table: a row per encoder, metric and target (test MSE and GTC per target;
+/// mean GTC and KNN-MSE over all), with the probe seed, the task, the camera and the paper's
+/// Table 1 figure beside the trained encoder's test MSE.
+fn metrics_table(
+    results: &[ProbeResult],
+    targets: &[String],
+    task: &TaskInfo,
+    camera: &str,
+    seed: u64,
+) -> Result<DataFrame> {
+    let mut rows: Vec<(&str, &str, f64, &str)> = Vec::new();
+    for r in results {
+        for (j, t) in targets.iter().enumerate() {
+            rows.push((t, "test_mse", r.mse[j], &r.encoder));
+            rows.push((t, "gtc", r.gtc[j], &r.encoder));
+        }
+        rows.push(("all", "gtc_mean", r.gtc.iter().sum::<f64>() / targets.len() as f64, &r.encoder));
+        rows.push(("all", "knn_mse", r.knn_mse, &r.encoder));
+    }
+    let paper = |(target, metric, _, encoder): &(&str, &str, f64, &str)| match (*metric, *encoder, task.builtin) {
+        ("test_mse", "trained", Some(b)) => paper_mse(b, camera, target),
+        _ => None,
+    };
+    Ok(df!(
+        "target" => rows.iter().map(|r| r.0).collect::<Vec<_>>(),
+        "metric" => rows.iter().map(|r| r.1).collect::<Vec<_>>(),
+        "value" => rows.iter().map(|r| r.2).collect::<Vec<_>>(),
+        "encoder" => rows.iter().map(|r| r.3).collect::<Vec<_>>(),
+        "seed" => vec![seed; rows.len()],
+        "task" => vec![task.name.as_str(); rows.len()],
+        "camera" => vec![camera; rows.len()],
+        "paper" => rows.iter().map(paper).collect::<Vec<_>>(),
+    )?)
 }
 
 fn report(task: &TaskInfo, camera: &str, targets: &[String], results: &[ProbeResult], cfg: &ProbeConfig) -> String {
@@ -390,7 +426,7 @@ fn report(task: &TaskInfo, camera: &str, targets: &[String], results: &[ProbeRes
         "Test MSE of an MLP ({} x {} ReLU, Adam, {}, batch {}) from the state [s_p; s_v] to each normalised target, trained on the training split, tested on the test split; GTC = max |Pearson r| with any state dimension.\n",
         cfg.layers,
         cfg.hidden,
-        cfg.steps.map_or(format!("{} epochs", cfg.epochs), |s| format!("{s} steps")),
+        if cfg.steps == 0 { format!("{} epochs", cfg.epochs) } else { format!("{} steps", cfg.steps) },
         cfg.batch_size
     );
     let _ =

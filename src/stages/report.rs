@@ -20,6 +20,7 @@ use anyhow::{Context, Result, bail, ensure};
 use polars::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::io::frame::{floats, strings};
 use crate::stage::{Ctx, PipelineFile, Stage, Summary, VariantInfo};
 
 pub const SECTIONS: &[&str] = &["report"];
@@ -134,9 +135,7 @@ fn sources<'a>(ctx: &'a Ctx, stage: &str) -> Result<Vec<Source<'a>>> {
 fn scan(src: &Source, file: &str) -> Result<LazyFrame> {
     let path = src.dir.join(file);
     ensure!(path.is_file(), "{}: missing (run {} has not written it)", path.display(), src.run);
-    let lf = LazyFrame::scan_parquet(PlRefPath::new(path.to_string_lossy().as_ref()), ScanArgsParquet::default())
-        .map_err(|e| anyhow::anyhow!("cannot scan {}: {e}", path.display()))?;
-    Ok(lf.with_columns([
+    Ok(crate::io::frame::scan(&path)?.with_columns([
         lit(src.setting.as_str()).alias("setting"),
         lit(src.seeds.as_str()).alias("seeds"),
         lit(src.run).alias("run"),
@@ -321,10 +320,16 @@ fn report(ctx: &Ctx, cfg: &ReportConfig, out: &Path) -> Result<Summary> {
     let long = long_table(ctx, cfg)?;
     let table = aggregate(long.clone()).context("report: aggregating the runs")?;
     let pairs = paired(&long, &ctx.variants).context("report: pairing the settings")?;
-    write_parquet(&out.join(TABLE), table.clone())?;
-    write_parquet(&out.join(PAIRS), pairs.clone())?;
+    let provenance = serde_json::json!({
+        "report": cfg,
+        "variants": ctx.variants.iter().map(|v| &v.label).collect::<Vec<_>>(),
+        "versions": crate::versions(),
+    })
+    .to_string();
+    crate::io::frame::write(&out.join(TABLE), &table, &[("pve".into(), provenance.clone())])?;
+    crate::io::frame::write(&out.join(PAIRS), &pairs, &[("pve".into(), provenance)])?;
     let text = markdown(ctx, &table, &pairs)?;
-    std::fs::write(out.join(MARKDOWN), &text)?;
+    crate::io::atomic::write_bytes(&out.join(MARKDOWN), &text)?;
     let drawn = figure(&out.join(FIGURE), &ctx.experiment, &table)?;
     let settings = strings(&table, "setting")?.into_iter().collect::<std::collections::BTreeSet<_>>().len();
     let line = format!(
@@ -335,26 +340,6 @@ fn report(ctx: &Ctx, cfg: &ReportConfig, out: &Path) -> Result<Summary> {
         if drawn { "" } else { " (no Table 1 figure: no target with a paper figure)" }
     );
     Ok(Summary { line, report: Some(text) })
-}
-
-fn write_parquet(path: &Path, mut df: DataFrame) -> Result<()> {
-    let file = std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
-    ParquetWriter::new(file)
-        .with_compression(ParquetCompression::Zstd(None))
-        .finish(&mut df)
-        .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", path.display()))?;
-    Ok(())
-}
-
-/// A string column as owned values ("" for null).
-fn strings(df: &DataFrame, name: &str) -> Result<Vec<String>> {
-    Ok(df.column(name)?.str()?.iter().map(|v| v.unwrap_or_default().to_string()).collect())
-}
-
-/// A float column (NaN for null).
-fn floats(df: &DataFrame, name: &str) -> Result<Vec<f64>> {
-    let c = df.column(name)?.cast(&DataType::Float64)?;
-    Ok(c.f64()?.iter().map(|v| v.unwrap_or(f64::NAN)).collect())
 }
 
 /// Four significant digits, plain.
@@ -412,6 +397,25 @@ impl Rows {
         }
         format!("{} ± {} ({}-{})", sig(self.mean[i]), sig(self.stderr[i]), sig(self.min[i]), sig(self.max[i]))
     }
+    /// The row of one task and camera's figure.
+    fn find_task(
+        &self,
+        (task, camera): (&str, &str),
+        setting: &str,
+        encoder: &str,
+        metric: &str,
+        target: &str,
+    ) -> Option<usize> {
+        (0..self.setting.len()).find(|&i| {
+            self.task[i] == task
+                && self.camera[i] == camera
+                && self.setting[i] == setting
+                && self.encoder[i] == encoder
+                && self.metric[i] == metric
+                && self.target[i] == target
+        })
+    }
+
     fn find(&self, setting: &str, encoder: &str, metric: &str, target: &str) -> Option<usize> {
         (0..self.setting.len()).find(|&i| {
             self.setting[i] == setting
@@ -431,6 +435,27 @@ fn distinct(values: &[String]) -> Vec<&str> {
         }
     }
     out
+}
+
+/// One setting's Table 1 with every encoder beside the trained one (Table 1's layout with
+/// the paper's baselines).
+fn every_encoder(s: &mut String, r: &Rows, setting: &str, task: &str, camera: &str, targets: &[String]) {
+    let encoders = [("trained", "trained"), ("random", "untrained"), ("true_state", "true state")];
+    let _ = writeln!(s, "### {task} ({camera}), {setting}: test MSE per encoder\n");
+    let head: String = encoders.iter().map(|(_, label)| format!(" {label} |")).collect();
+    let _ = writeln!(s, "| target |{head} paper |\n| --- |{} --- |", " --- |".repeat(encoders.len()));
+    for t in targets {
+        let cells: String = encoders
+            .iter()
+            .map(|(enc, _)| {
+                r.find_task((task, camera), setting, enc, "test_mse", t)
+                    .map_or(" — |".to_string(), |i| format!(" {} |", r.cell(i)))
+            })
+            .collect();
+        let paper = r.find_task((task, camera), setting, "trained", "test_mse", t).map_or(f64::NAN, |i| r.paper[i]);
+        let _ = writeln!(s, "| {t} |{cells} {} |", sig(paper));
+    }
+    s.push('\n');
 }
 
 fn markdown(ctx: &Ctx, table: &DataFrame, pairs: &DataFrame) -> Result<String> {
@@ -487,13 +512,13 @@ fn markdown(ctx: &Ctx, table: &DataFrame, pairs: &DataFrame) -> Result<String> {
             .filter(|&&i| r.task[i] == *task && r.camera[i] == *camera)
             .map(|&i| r.target[i].clone())
             .collect();
-        let targets = distinct(&of_task);
-        for t in targets {
+        let targets: Vec<String> = distinct(&of_task).into_iter().map(String::from).collect();
+        for t in &targets {
             let mut line = format!("| {t} |");
             let mut ratios = String::new();
             let mut paper = f64::NAN;
             for st in &settings {
-                match r.find(st, "trained", "test_mse", t) {
+                match r.find_task((task, camera), st, "trained", "test_mse", t) {
                     Some(i) => {
                         line += &format!(" {} |", r.cell(i));
                         ratios += &format!(
@@ -535,6 +560,9 @@ fn markdown(ctx: &Ctx, table: &DataFrame, pairs: &DataFrame) -> Result<String> {
             );
         }
         s.push('\n');
+        for st in &settings {
+            every_encoder(&mut s, &r, st, task, camera, &targets);
+        }
     }
     // Training.
     if r.metric.iter().any(|m| m == "train_steps") {

@@ -183,7 +183,7 @@ pub fn viz(inp: &VizInputs, out: &Path) -> Result<VizReport> {
             "states/positions",
             &rerun::Points3D::new(proj.iter().map(|&p| f32x3(p)))
                 .with_colors(test.reward.iter().map(|&r| rgb(norm_reward(r))))
-                .with_radii([0.02f32 * scale(&proj) as f32]),
+                .with_radii([0.02f32 * scale(&proj)? as f32]),
         )?;
         // One episode stepped along `step`.
         for (t, &i) in rows.iter().enumerate() {
@@ -256,9 +256,11 @@ pub fn viz(inp: &VizInputs, out: &Path) -> Result<VizReport> {
 }
 
 /// Typical spread of the points (for marker sizes).
-fn scale(p: &[[f64; 3]]) -> f64 {
-    let (_, var) = crate::stats::column_mean_var(p.iter().map(|x| &x[..]), 3);
-    var.iter().sum::<f64>().sqrt().max(1e-6)
+fn scale(p: &[[f64; 3]]) -> Result<f64> {
+    let names = ["pc1", "pc2", "pc3"].map(String::from);
+    let points = crate::io::frame::from_row_major(p.as_flattened(), &names)?;
+    let (_, std) = crate::stats::column_mean_std(polars::prelude::IntoLazy::lazy(points))?;
+    Ok(std.iter().map(|s| s * s).sum::<f64>().sqrt().max(1e-6))
 }
 
 /// The learning process: snapshots (each in its own PCA) and scalar losses on `train_step`.
@@ -290,7 +292,7 @@ fn log_training(rec: &rerun::RecordingStream, train_dir: &Path) -> Result<usize>
             "training/states",
             &rerun::Points3D::new(pts.iter().map(|&p| f32x3(p)))
                 .with_colors(s.reward.iter().map(|&r| rgb(if hi > lo { (r - lo) / (hi - lo) } else { 0.5 })))
-                .with_radii([0.02f32 * scale(&pts) as f32]),
+                .with_radii([0.02f32 * scale(&pts)? as f32]),
         )?;
     }
     Ok(snaps.len())

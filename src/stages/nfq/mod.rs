@@ -26,6 +26,7 @@ use crate::stages::encode;
 use algorithm::{EpochResult, NfqConfig};
 use curves::{plot_curves, report_markdown, summarise, write_curves, write_epochs, write_optimal};
 use optimal::Reference;
+use polars::prelude::{col, lit};
 use serde::Deserialize;
 
 pub mod algorithm;
@@ -35,14 +36,6 @@ pub mod optimal;
 
 pub use curves::{CURVES, CURVES_PNG, CurveRow, EPOCHS, OPTIMAL, QNETS, SUMMARY, SourceSummary, read_curves};
 pub use env::{TaskEnv, View};
-
-/// Mean and std (floored) of each column of row-major `rows` with `d` columns, skipping rows
-/// with a NaN (the first velocity of every episode).
-pub fn column_stats(rows: &[f32], d: usize) -> (Vec<f32>, Vec<f32>) {
-    let valid = rows.chunks(d).filter(|r| r.iter().all(|v| v.is_finite()));
-    let (mean, var) = crate::stats::column_mean_var(valid, d);
-    (mean.iter().map(|&m| m as f32).collect(), var.iter().map(|&v| v.sqrt().max(1e-6) as f32).collect())
-}
 
 /// The divisors of NFQ's inputs: each dimension's own std ("per_dimension"), or one for all
 /// ("shared": the root mean square of the dimensions' stds), which keeps the metric the
@@ -74,20 +67,26 @@ fn source_stats(
         path.display(),
         meta["model_sha256"]
     );
-    let e = encode::read(&path)?;
-    ensure!(e.k == k, "{}: states have {} dimensions, the model {k}", path.display(), e.k);
-    if source == "true_state" {
-        let names = task.target_names();
-        let cols: Vec<&[f64]> = names
-            .iter()
-            .map(|n| e.column(n).with_context(|| format!("{}: column '{n}' missing", encode_dir.join(table).display())))
-            .collect::<Result<_>>()?;
-        let rows: Vec<f32> = (0..e.len()).flat_map(|i| cols.iter().map(move |c| c[i] as f32)).collect();
-        return Ok(column_stats(&rows, names.len()));
-    }
-    let rows: Vec<f32> =
-        (0..e.len()).flat_map(|i| [&e.p[i * e.k..(i + 1) * e.k], &e.v[i * e.k..(i + 1) * e.k]].concat()).collect();
-    Ok(column_stats(&rows, 2 * e.k))
+    // The states over every frame with a velocity (an episode's first has none); the true
+    // state over every frame.
+    let mut lf = crate::io::frame::scan(&path)?;
+    let names = crate::io::frame::column_names(&mut lf)?;
+    let columns: Vec<String> = if source == "true_state" {
+        let targets: Vec<String> = task.target_names().iter().map(|n| n.to_string()).collect();
+        for n in &targets {
+            ensure!(names.contains(n), "{}: column '{n}' missing (a target of {task})", path.display());
+        }
+        targets
+    } else {
+        let dim = encode::state_dim(&path, &names)?;
+        ensure!(dim == k, "{}: states have {dim} dimensions, the model {k}", path.display());
+        lf = lf.filter(col("step").gt(lit(0u32)));
+        ["p", "v"].iter().flat_map(|x| (0..k).map(move |d| format!("{x}_{d}"))).collect()
+    };
+    let selected = lf.select(columns.iter().map(|c| col(c.as_str())).collect::<Vec<_>>());
+    let (mean, std) =
+        crate::stats::column_mean_std(selected).with_context(|| format!("statistics of {}", path.display()))?;
+    Ok((mean.iter().map(|&m| m as f32).collect(), std.iter().map(|&s| s.max(1e-6) as f32).collect()))
 }
 
 pub struct NfqReport {
