@@ -1,9 +1,9 @@
 //! Summary statistics shared by the stages: the per-column standardisation statistics of
-//! states (NFQ, the probe, viz; a polars aggregation), the spread of trials (NFQ's curves),
+//! states (NFQ, the probe, viz; from polars columns), the spread of trials (NFQ's curves),
 //! medians (benchmarks) and streaming value ranges (inspect).
 
-use anyhow::Result;
-use polars::prelude::{DataType, Expr, LazyFrame, col};
+use anyhow::{Result, ensure};
+use polars::prelude::{ChunkAgg, ChunkVar, DataFrame, DataType};
 
 /// Mean of `v` (0 for an empty slice).
 pub fn mean(v: &[f64]) -> f64 {
@@ -32,21 +32,22 @@ pub fn min_max(v: impl IntoIterator<Item = f64>) -> (f64, f64) {
     v.into_iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| (a.min(x), b.max(x)))
 }
 
-/// Per column of `lf` (cast to f64, nulls left out): the mean and the population standard
-/// deviation, in one aggregation.
-pub fn column_mean_std(mut lf: LazyFrame) -> Result<(Vec<f64>, Vec<f64>)> {
-    let names = crate::io::frame::column_names(&mut lf)?;
-    let cast = |n: &String| col(n.as_str()).cast(DataType::Float64);
-    let aggs: Vec<Expr> = names
-        .iter()
-        .flat_map(|n| [cast(n).mean().alias(format!("mean {n}")), cast(n).std(0).alias(format!("std {n}"))])
-        .collect();
-    let row = lf.select(aggs).collect()?;
-    let get = |name: String| -> Result<f64> {
-        Ok(crate::io::frame::floats(&row, &name)?.first().copied().unwrap_or(f64::NAN))
-    };
-    let mean = names.iter().map(|n| get(format!("mean {n}"))).collect::<Result<_>>()?;
-    let std = names.iter().map(|n| get(format!("std {n}"))).collect::<Result<_>>()?;
+/// Per column of `df` (any numeric type, as f64; nulls left out): the mean and the
+/// population standard deviation. Each column is one chunk first, so the sums, and with them
+/// the bytes of everything standardised by them, do not depend on how the table was read.
+/// A column that is not numeric, has no values or has a NaN or infinite one is an error
+/// naming it.
+pub fn column_mean_std(df: &DataFrame) -> Result<(Vec<f64>, Vec<f64>)> {
+    let (mut mean, mut std) = (Vec::new(), Vec::new());
+    for c in df.columns() {
+        let name = c.name();
+        ensure!(c.dtype().is_primitive_numeric(), "column '{name}' has type {}, expected a number", c.dtype());
+        let values = c.cast(&DataType::Float64)?.f64()?.rechunk().into_owned();
+        ensure!(values.len() > values.null_count(), "column '{name}' has no values");
+        ensure!(values.iter().flatten().all(f64::is_finite), "column '{name}' has NaN or infinite values");
+        mean.push(values.mean().unwrap_or(f64::NAN));
+        std.push(values.std(0).unwrap_or(f64::NAN));
+    }
     Ok((mean, std))
 }
 
@@ -88,19 +89,23 @@ impl Moments {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use polars::prelude::{IntoLazy, df};
+    use polars::prelude::df;
 
     #[test]
     fn column_statistics_of_a_known_table() {
         let df = df!("a" => [1.0f64, 3.0, 5.0], "b" => [10.0f32, 10.0, 10.0]).unwrap();
-        let (m, s) = column_mean_std(df.lazy()).unwrap();
+        let (m, s) = column_mean_std(&df).unwrap();
         assert_eq!(m, [3.0, 10.0]);
         assert!((s[0] - (8.0f64 / 3.0).sqrt()).abs() < 1e-12 && s[1] == 0.0, "{s:?}");
+        let err = |df: DataFrame| column_mean_std(&df).unwrap_err().to_string();
+        assert!(err(df!("x" => [1.0, f64::NAN]).unwrap()).contains("'x' has NaN or infinite values"));
+        assert!(err(df!("s" => ["a"]).unwrap()).contains("'s' has type str, expected a number"));
+        assert!(err(df!("e" => [None::<f64>]).unwrap()).contains("'e' has no values"));
     }
 
     #[test]
     fn nulls_are_left_out_of_the_column_statistics() {
-        let (m, s) = column_mean_std(df!("v" => [None, Some(2.0f32), Some(4.0)]).unwrap().lazy()).unwrap();
+        let (m, s) = column_mean_std(&df!("v" => [None, Some(2.0f32), Some(4.0)]).unwrap()).unwrap();
         assert_eq!((m[0], s[0]), (3.0, 1.0));
     }
 
@@ -119,7 +124,7 @@ mod tests {
     fn streaming_moments_match_the_two_pass_ones() {
         let v: Vec<f64> = (0..100).map(|i| (i as f64 * 0.37).sin()).collect();
         let m = Moments::of(v.iter().copied());
-        let (mean2, std2) = column_mean_std(df!("v" => &v).unwrap().lazy()).unwrap();
+        let (mean2, std2) = column_mean_std(&df!("v" => &v).unwrap()).unwrap();
         assert_eq!(m.n, 100);
         assert!((m.mean() - mean2[0]).abs() < 1e-12 && (m.std() - std2[0]).abs() < 1e-9);
         assert_eq!((m.min, m.max), min_max(v.iter().copied()));

@@ -26,20 +26,35 @@ fn list(dir: &Path, rel: &str, out: &mut BTreeMap<String, String>) {
     }
 }
 
-#[test]
-fn smoke_pipeline_artifacts_are_the_recorded_bytes() {
-    let manifest = Path::new(env!("CARGO_MANIFEST_DIR"));
+/// The smoke pipeline's artifacts as `sha256  file` lines, run with extra environment variables.
+fn smoke_artifacts(env: &[(&str, &str)]) -> String {
     let tmp = tempfile::tempdir().unwrap();
     let out = Command::new(env!("CARGO_BIN_EXE_pve"))
         .args(["run", "pipelines/smoke.toml", "--quiet", "--root"])
         .arg(tmp.path())
-        .current_dir(manifest)
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .envs(env.iter().copied())
         .output()
         .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let mut now = BTreeMap::new();
     list(&tmp.path().join("smoke"), "", &mut now);
-    let text: String = now.iter().map(|(f, h)| format!("{h}  {f}\n")).collect();
+    now.iter().map(|(f, h)| format!("{h}  {f}\n")).collect()
+}
+
+/// Polars reads a table in morsels whose size and count depend on its settings and the thread
+/// count; the statistics pve takes from those tables must not.
+#[test]
+fn smoke_artifacts_do_not_depend_on_how_polars_chunks_a_scan() {
+    let default = smoke_artifacts(&[]);
+    let chunked = smoke_artifacts(&[("POLARS_IDEAL_MORSEL_SIZE", "7"), ("POLARS_MAX_THREADS", "1")]);
+    assert_eq!(default, chunked);
+}
+
+#[test]
+fn smoke_pipeline_artifacts_are_the_recorded_bytes() {
+    let manifest = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let text = smoke_artifacts(&[]);
     let recorded_path = manifest.join("tests/smoke-artifacts.sha256");
     if std::env::var_os("PVE_UPDATE_ARTIFACTS").is_some() {
         std::fs::write(&recorded_path, &text).unwrap();

@@ -430,6 +430,57 @@ fn bad_sweeps_are_named_with_their_line() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("`nfq.seed` is not swept"));
 }
 
+/// NFQ in the report: every trial of every run is a sample, its final return the mean of its
+/// last epochs, also as a fraction of the run's optimal reference.
+#[test]
+fn the_report_pools_nfq_trials_over_runs() {
+    use polars::prelude::*;
+    let sweep = "\n[sweep]\n\"nfq.seed\" = [0, 1]\n\n[report]\nstages = [\"nfq\"]\n";
+    let e = Exp::new(&(smoke_text() + sweep));
+    run_actions(&e, &[]);
+    let read = |path: PathBuf| ParquetReader::new(std::fs::File::open(path).unwrap()).finish().unwrap();
+    let (mut finals, mut fractions) = (Vec::new(), Vec::new());
+    for seed in 0..2 {
+        let dir = e.dir().join(format!("nfq@nfq.seed={seed}"));
+        let curves = read(dir.join("curves.parquet"));
+        let optimal = read(dir.join("optimal.parquet")).column("return").unwrap().f64().unwrap().get(0).unwrap();
+        let last = curves.column("epoch").unwrap().u32().unwrap().max().unwrap();
+        for trial in 0..2u32 {
+            let r = curves
+                .clone()
+                .lazy()
+                .filter(col("source").eq(lit("true_state")).and(col("trial").eq(lit(trial))))
+                .filter(col("epoch").cast(DataType::Int64).gt(lit(last as i64 - 5)))
+                .collect()
+                .unwrap();
+            let v: Vec<f64> = r.column("return").unwrap().f64().unwrap().into_no_null_iter().collect();
+            finals.push(v.iter().sum::<f64>() / v.len() as f64);
+            fractions.push(finals.last().unwrap() / optimal);
+        }
+    }
+    let table = read(e.dir().join("report/report.parquet"));
+    let get = |metric: &str, c: &str| {
+        let row = table
+            .clone()
+            .lazy()
+            .filter(col("encoder").eq(lit("true_state")).and(col("metric").eq(lit(metric))))
+            .collect()
+            .unwrap();
+        assert_eq!(row.height(), 1, "{row}");
+        row.column(c).unwrap().cast(&DataType::Float64).unwrap().f64().unwrap().get(0).unwrap()
+    };
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let mut sorted = finals.clone();
+    sorted.sort_by(f64::total_cmp);
+    assert_eq!(get("nfq_final_return", "n"), 4.0, "2 runs x 2 trials");
+    assert!((get("nfq_final_return", "mean") - mean(&finals)).abs() < 1e-9);
+    assert!((get("nfq_final_return", "median") - 0.5 * (sorted[1] + sorted[2])).abs() < 1e-9);
+    assert_eq!(get("nfq_final_return", "max"), sorted[3]);
+    assert!((get("nfq_final_of_optimal", "mean") - mean(&fractions)).abs() < 1e-9);
+    let md = std::fs::read_to_string(e.dir().join("report/report.md")).unwrap();
+    assert!(md.contains("## NFQ: final greedy return") && md.contains("| true_state | 4 |"), "{md}");
+}
+
 #[test]
 fn the_report_aggregates_every_variant_over_seeds() {
     use polars::prelude::*;

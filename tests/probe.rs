@@ -157,7 +157,11 @@ fn encode_tables_are_read_by_column_name() {
     let err = bad(table.clone().lazy().with_column(col("episode").cast(DataType::Float64)).collect().unwrap());
     assert!(err.contains("'episode' has type f64, expected u32"), "{err}");
     let err = bad(table.clone().lazy().with_column(lit("x").alias("qpos_0")).collect().unwrap());
-    assert!(err.contains("'qpos_0' has type str, expected a float"), "{err}");
+    assert!(err.contains("'qpos_0' has type str, expected f64"), "{err}");
+    let err = bad(table.clone().lazy().with_column(col("p_1").cast(DataType::Float64)).collect().unwrap());
+    assert!(err.contains("'p_1' has type f64, expected f32"), "{err}");
+    let err = bad(table.clone().lazy().with_column(col("v_0").alias("v_2")).collect().unwrap());
+    assert!(err.contains("'v_2' has no p_2"), "{err}");
     let err = bad(table.select(["episode", "step"]).unwrap());
     assert!(err.contains("no column 'p_0'"), "{err}");
     let err = format!("{:#}", probe::Split::read(&path, &["ball_x".to_string()]).unwrap_err());

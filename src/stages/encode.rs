@@ -142,6 +142,8 @@ pub fn state_dim(path: &Path, names: &[String]) -> Result<usize> {
         let v = format!("v_{d}");
         ensure!(names.contains(&v), "{}: column '{v}' missing (there is a p_{d})", path.display());
     }
+    let stray = format!("v_{k}");
+    ensure!(!names.contains(&stray), "{}: column '{stray}' has no p_{k}", path.display());
     Ok(k)
 }
 
@@ -161,16 +163,16 @@ pub fn read(path: &Path) -> Result<Encoded> {
         ensure!(c.null_count() == 0, "{} has nulls", ctx(name));
         Ok(c.u32()?.into_no_null_iter().collect())
     };
-    let floats = |name: &str| -> Result<Vec<f64>> {
+    let floats = |name: &str, want: DataType| -> Result<Vec<f64>> {
         let c = df.column(name).with_context(|| format!("{} missing", ctx(name)))?;
-        ensure!(c.dtype().is_float(), "{} has type {}, expected a float", ctx(name), c.dtype());
+        ensure!(c.dtype() == &want, "{} has type {}, expected {want}", ctx(name), c.dtype());
         crate::io::frame::floats(&df, name)
     };
-    let (episode, step, reward) = (ids("episode")?, ids("step")?, floats("reward")?);
+    let (episode, step, reward) = (ids("episode")?, ids("step")?, floats("reward", DataType::Float64)?);
     let n = episode.len();
     let (mut p, mut v) = (vec![0.0f32; n * k], vec![0.0f32; n * k]);
     for d in 0..k {
-        let (pd, vd) = (floats(&format!("p_{d}"))?, floats(&format!("v_{d}"))?);
+        let (pd, vd) = (floats(&format!("p_{d}"), DataType::Float32)?, floats(&format!("v_{d}"), DataType::Float32)?);
         for i in 0..n {
             p[i * k + d] = pd[i] as f32;
             v[i * k + d] = vd[i] as f32;
@@ -184,7 +186,11 @@ pub fn read(path: &Path) -> Result<Encoded> {
                 .and_then(|r| r.parse::<usize>().ok())
                 .is_some_and(|d| d < k)
     };
-    let columns = names.iter().filter(|n| !fixed(n)).map(|n| Ok((n.clone(), floats(n)?))).collect::<Result<_>>()?;
+    let columns = names
+        .iter()
+        .filter(|n| !fixed(n))
+        .map(|n| Ok((n.clone(), floats(n, DataType::Float64)?)))
+        .collect::<Result<_>>()?;
     Ok(Encoded { k, episode, step, p, v, reward, columns })
 }
 

@@ -6,8 +6,8 @@
 //! MSE on targets normalised with training-split statistics, trained on the training split
 //! and tested on the separately collected test split. The paper trains "for 200 steps": by
 //! default read as 200 epochs (passes over the training split) in mini-batches; `steps`
-//! reads it literally, as that many Adam steps. `epochs`, `steps` and `batch_size` are
-//! recorded with the metrics.
+//! (> 0) reads it literally, as that many Adam steps. The probe config (`steps` only when set)
+//! is recorded with the metrics.
 
 use std::collections::BTreeMap;
 use std::fmt::Write;
@@ -84,7 +84,7 @@ struct Standardise {
 
 impl Standardise {
     fn fit(df: &DataFrame) -> Result<Standardise> {
-        let (mean, std) = crate::stats::column_mean_std(df.clone().lazy())?;
+        let (mean, std) = crate::stats::column_mean_std(df)?;
         let names = df.get_column_names().iter().map(|n| n.to_string()).collect();
         Ok(Standardise { names, mean, std: std.into_iter().map(|s| s.max(1e-8)).collect() })
     }
@@ -123,7 +123,7 @@ pub fn regress(
     let mut order: Vec<usize> = (0..n).collect();
     let bs = cfg.batch_size.min(n).max(1);
     let (mut xb, mut yb) = (Vec::with_capacity(bs * d_in), Vec::with_capacity(bs * d_out));
-    // `steps` set: epochs until that many mini-batches, the last one cut short.
+    // `steps` > 0: epochs until that many mini-batches, the last one cut short.
     let (epochs, mut steps_left) = match cfg.steps {
         0 => (cfg.epochs, usize::MAX),
         s => (s.div_ceil(n.div_ceil(bs)), s),
@@ -247,6 +247,16 @@ impl Split {
             .select(states.iter().chain(targets).map(|c| col(c.as_str())).collect::<Vec<_>>())
             .collect()
             .map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))?;
+        for c in df.columns() {
+            ensure!(
+                c.dtype().is_float() && c.null_count() == 0,
+                "{}: column '{}' has type {} with {} nulls, expected floats without nulls after an episode's first step",
+                path.display(),
+                c.name(),
+                c.dtype(),
+                c.null_count()
+            );
+        }
         Ok(Split { states: df.select(states)?, targets: df.select(targets.iter().map(String::as_str))? })
     }
 

@@ -1,16 +1,19 @@
 //! `pve report`: one table across the variants of a sweep. Polars scans every variant's
-//! probe `metrics.parquet`, training `log.parquet` and NFQ `epochs.parquet` lazily into one
-//! long table (setting, seeds, run, task, camera, encoder, metric, target, value, paper) and
-//! aggregates it per setting: mean, standard error and range over the seeds, and the ratio
-//! to the paper's Table 1.
+//! probe `metrics.parquet`, training `log.parquet` and NFQ `curves.parquet` (with the run's
+//! `optimal.parquet`) lazily into one long table (setting, seeds, run, trial, task, camera,
+//! encoder, metric, target, value, paper) and aggregates it per setting: mean, standard
+//! error, median and range over the seeds (and NFQ's trials), and the ratio to the paper's
+//! Table 1.
 //!
 //! A variant's *setting* is its non-seed settings (a key whose last part is `seed` is a
 //! seed): the runs of one setting differ only in seeds, so their spread is the seed spread.
-//! Two settings that differ in one key are also compared pair by pair, on equal seeds.
+//! An NFQ trial is a seed too (trial t of a run starts from its seed + t). Two settings that
+//! differ in one key are also compared pair by pair, on equal seeds and trials.
 //!
 //! Outputs: `report.parquet` (one row per setting, encoder, metric and target: n, mean,
-//! stderr, min, max, paper, ratio), `pairs.parquet` (the paired comparisons), `report.md`
-//! and `ratios.png` (the trained encoder's Table 1 ratios with standard-error bars).
+//! stderr, median, min, max, paper, ratio), `pairs.parquet` (the paired comparisons), `report.md`
+//! (Table 1 per task and setting with every encoder, training, NFQ, the pairs) and `ratios.png`
+//! (the trained encoder's Table 1 ratios with standard-error bars).
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -144,7 +147,7 @@ fn scan(src: &Source, file: &str) -> Result<LazyFrame> {
 
 /// The long table's columns, in order.
 fn long_columns() -> Vec<Expr> {
-    ["setting", "seeds", "run", "task", "camera", "encoder", "metric", "target", "value", "paper"]
+    ["setting", "seeds", "run", "trial", "task", "camera", "encoder", "metric", "target", "value", "paper"]
         .iter()
         .map(|c| col(*c))
         .collect()
@@ -160,7 +163,7 @@ fn long_table(ctx: &Ctx, cfg: &ReportConfig) -> Result<LazyFrame> {
             parts.push(match stage.as_str() {
                 "probe" => lf
                     .filter(col("metric").neq(lit("gtc")))
-                    .with_columns([col("value").cast(DataType::Float64)])
+                    .with_columns([col("value").cast(DataType::Float64), lit(0u32).alias("trial")])
                     .select(long_columns()),
                 "train" => {
                     let one = |metric: &str, value: Expr| {
@@ -168,6 +171,7 @@ fn long_table(ctx: &Ctx, cfg: &ReportConfig) -> Result<LazyFrame> {
                             col("setting").first(),
                             col("seeds").first(),
                             col("run").first(),
+                            lit(0u32).alias("trial"),
                             null_str().alias("task"),
                             null_str().alias("camera"),
                             lit("trained").alias("encoder"),
@@ -182,23 +186,40 @@ fn long_table(ctx: &Ctx, cfg: &ReportConfig) -> Result<LazyFrame> {
                         UnionArgs::default(),
                     )?
                 }
-                "nfq" => lf
-                    // "Final" as the NFQ summary reads it: the mean over the last five epochs.
-                    .filter(col("epoch").cast(DataType::Int64).gt(col("epoch").cast(DataType::Int64).max() - lit(5)))
-                    .group_by_stable([col("setting"), col("seeds"), col("run"), col("source")])
-                    .agg([col("mean").mean().alias("value")])
-                    .select([
-                        col("setting"),
-                        col("seeds"),
-                        col("run"),
-                        null_str().alias("task"),
-                        null_str().alias("camera"),
-                        col("source").alias("encoder"),
-                        lit("nfq_final_return").alias("metric"),
-                        lit("all").alias("target"),
-                        col("value"),
-                        lit(NULL).cast(DataType::Float64).alias("paper"),
-                    ]),
+                "nfq" => {
+                    // Per trial, "final" as the NFQ summary reads it: the mean of its last
+                    // epochs' greedy returns; and that as a fraction of the run's optimal reference.
+                    let last = crate::stages::nfq::curves::FINAL_EPOCHS as i64;
+                    let epoch = || col("epoch").cast(DataType::Int64);
+                    let finals = lf
+                        .filter(epoch().gt(epoch().max() - lit(last)))
+                        .group_by_stable(["setting", "seeds", "run", "source", "trial"].map(col))
+                        .agg([col("return").mean().alias("value")]);
+                    let optimal = scan(&src, crate::stages::nfq::curves::OPTIMAL)?.collect()?;
+                    let optimal = floats(&optimal, "return")?.first().copied().unwrap_or(f64::NAN);
+                    let row = |metric: &str, value: Expr| {
+                        finals.clone().select([
+                            col("setting"),
+                            col("seeds"),
+                            col("run"),
+                            col("trial").cast(DataType::UInt32),
+                            null_str().alias("task"),
+                            null_str().alias("camera"),
+                            col("source").alias("encoder"),
+                            lit(metric).alias("metric"),
+                            lit("all").alias("target"),
+                            value.alias("value"),
+                            lit(NULL).cast(DataType::Float64).alias("paper"),
+                        ])
+                    };
+                    concat(
+                        [
+                            row("nfq_final_return", col("value")),
+                            row("nfq_final_of_optimal", col("value") / lit(optimal)),
+                        ],
+                        UnionArgs::default(),
+                    )?
+                }
                 other => bail!("report: cannot read stage {other}"),
             });
         }
@@ -208,9 +229,9 @@ fn long_table(ctx: &Ctx, cfg: &ReportConfig) -> Result<LazyFrame> {
 
 fn stage_file(stage: &str) -> &'static str {
     match stage {
-        "probe" => "metrics.parquet",
+        "probe" => crate::stages::probe::METRICS,
         "train" => crate::stages::train::LOG,
-        _ => crate::stages::nfq::curves::EPOCHS,
+        _ => crate::stages::nfq::curves::CURVES,
     }
 }
 
@@ -222,6 +243,7 @@ fn aggregate(long: LazyFrame) -> Result<DataFrame> {
         .agg([
             col("value").count().cast(DataType::Float64).alias("n"),
             col("value").mean().alias("mean"),
+            col("value").median().alias("median"),
             col("value").std(1).alias("std"),
             col("value").min().alias("min"),
             col("value").max().alias("max"),
@@ -234,8 +256,8 @@ fn aggregate(long: LazyFrame) -> Result<DataFrame> {
         ])
         .select(
             [
-                "setting", "task", "camera", "encoder", "metric", "target", "n", "mean", "stderr", "min", "max",
-                "paper", "ratio",
+                "setting", "task", "camera", "encoder", "metric", "target", "n", "mean", "stderr", "median", "min",
+                "max", "paper", "ratio",
             ]
             .map(col),
         )
@@ -275,6 +297,7 @@ fn paired(long: &LazyFrame, variants: &[VariantInfo]) -> Result<DataFrame> {
         let side = |setting: &str, name: &str| {
             long.clone().filter(col("setting").eq(lit(setting)).and(col("encoder").eq(lit("random")).not())).select([
                 col("seeds"),
+                col("trial"),
                 col("encoder"),
                 col("metric"),
                 col("target"),
@@ -284,7 +307,7 @@ fn paired(long: &LazyFrame, variants: &[VariantInfo]) -> Result<DataFrame> {
         };
         // In the order of a's rows, so that the table follows the targets' order.
         let args = JoinArgs { maintain_order: MaintainOrderJoin::Left, ..JoinArgs::new(JoinType::Inner) };
-        let on = ["seeds", "encoder", "metric", "target"].map(col);
+        let on = ["seeds", "trial", "encoder", "metric", "target"].map(col);
         parts.push(
             side(&a, "a")
                 .join(side(&b, "b"), on.clone(), on, args)
@@ -365,6 +388,7 @@ struct Rows {
     n: Vec<f64>,
     mean: Vec<f64>,
     stderr: Vec<f64>,
+    median: Vec<f64>,
     min: Vec<f64>,
     max: Vec<f64>,
     paper: Vec<f64>,
@@ -383,6 +407,7 @@ impl Rows {
             n: floats(df, "n")?,
             mean: floats(df, "mean")?,
             stderr: floats(df, "stderr")?,
+            median: floats(df, "median")?,
             min: floats(df, "min")?,
             max: floats(df, "max")?,
             paper: floats(df, "paper")?,
@@ -544,12 +569,16 @@ fn markdown(ctx: &Ctx, table: &DataFrame, pairs: &DataFrame) -> Result<String> {
             let mean_of = |enc: &str| {
                 let v: Vec<f64> = probe_rows
                     .iter()
-                    .filter(|&&i| r.setting[i] == *st && r.encoder[i] == enc && r.task[i] == *task)
+                    .filter(|&&i| {
+                        r.setting[i] == *st && r.encoder[i] == enc && r.task[i] == *task && r.camera[i] == *camera
+                    })
                     .map(|&i| r.mean[i])
                     .collect();
                 if v.is_empty() { "—".to_string() } else { sig(v.iter().sum::<f64>() / v.len() as f64) }
             };
-            let whole = |metric: &str| r.find(st, "trained", metric, "all").map_or("—".to_string(), |i| r.cell(i));
+            let whole = |metric: &str| {
+                r.find_task((task, camera), st, "trained", metric, "all").map_or("—".to_string(), |i| r.cell(i))
+            };
             let _ = writeln!(
                 s,
                 "| {st} | {} | {} | {} | {} |",
@@ -581,10 +610,22 @@ fn markdown(ctx: &Ctx, table: &DataFrame, pairs: &DataFrame) -> Result<String> {
     if !nfq.is_empty() {
         let _ = writeln!(
             s,
-            "## NFQ: final greedy return (mean of the last 5 epochs' trial means)\n\n| setting | source | runs | return |\n| --- | --- | --- | --- |"
+            "## NFQ: final greedy return\n\nPer trial the mean of its last {} epochs' greedy returns, over every trial of the setting's runs; of optimal: that over the run's optimal reference.\n\n| setting | source | trials | final return | median | of optimal (mean, median) |\n| --- | --- | --- | --- | --- | --- |",
+            crate::stages::nfq::curves::FINAL_EPOCHS
         );
         for &i in &nfq {
-            let _ = writeln!(s, "| {} | {} | {} | {} |", r.setting[i], r.encoder[i], r.n[i], r.cell(i));
+            let of = r
+                .find(&r.setting[i], &r.encoder[i], "nfq_final_of_optimal", "all")
+                .map_or("—".to_string(), |j| format!("{:.0}%, {:.0}%", 100.0 * r.mean[j], 100.0 * r.median[j]));
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {} | {} | {of} |",
+                r.setting[i],
+                r.encoder[i],
+                r.n[i],
+                r.cell(i),
+                sig(r.median[i])
+            );
         }
         s.push('\n');
     }

@@ -259,7 +259,7 @@ pub fn viz(inp: &VizInputs, out: &Path) -> Result<VizReport> {
 fn scale(p: &[[f64; 3]]) -> Result<f64> {
     let names = ["pc1", "pc2", "pc3"].map(String::from);
     let points = crate::io::frame::from_row_major(p.as_flattened(), &names)?;
-    let (_, std) = crate::stats::column_mean_std(polars::prelude::IntoLazy::lazy(points))?;
+    let (_, std) = crate::stats::column_mean_std(&points)?;
     Ok(std.iter().map(|s| s * s).sum::<f64>().sqrt().max(1e-6))
 }
 

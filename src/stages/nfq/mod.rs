@@ -83,9 +83,11 @@ fn source_stats(
         lf = lf.filter(col("step").gt(lit(0u32)));
         ["p", "v"].iter().flat_map(|x| (0..k).map(move |d| format!("{x}_{d}"))).collect()
     };
-    let selected = lf.select(columns.iter().map(|c| col(c.as_str())).collect::<Vec<_>>());
-    let (mean, std) =
-        crate::stats::column_mean_std(selected).with_context(|| format!("statistics of {}", path.display()))?;
+    let selected = lf
+        .select(columns.iter().map(|c| col(c.as_str())).collect::<Vec<_>>())
+        .collect()
+        .map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))?;
+    let (mean, std) = crate::stats::column_mean_std(&selected).with_context(|| format!("{}", path.display()))?;
     Ok((mean.iter().map(|&m| m as f32).collect(), std.iter().map(|&s| s.max(1e-6) as f32).collect()))
 }
 
