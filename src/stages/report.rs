@@ -182,7 +182,11 @@ fn long_table(ctx: &Ctx, cfg: &ReportConfig) -> Result<LazyFrame> {
                         ])
                     };
                     concat(
-                        [one("train_steps", col("step").max()), one("train_seconds", col("wall_s").max())],
+                        [
+                            // The log holds every 10th step and the last, numbered from 0.
+                            one("train_steps", col("step").max() + lit(1u32)),
+                            one("train_seconds", col("wall_s").max()),
+                        ],
                         UnionArgs::default(),
                     )?
                 }
@@ -266,8 +270,8 @@ fn aggregate(long: LazyFrame) -> Result<DataFrame> {
 
 /// Pairs of settings to compare: those that differ in exactly one key, or the only two
 /// settings there are (a zip changes several keys together): (keys, values in a, values in
-/// b, a, b).
-fn comparable(variants: &[VariantInfo]) -> Vec<(String, String, String, String, String)> {
+/// b, the settings both share, a, b).
+fn comparable(variants: &[VariantInfo]) -> Vec<(String, String, String, String, String, String)> {
     let mut settings: Vec<(String, BTreeMap<&str, &str>)> = Vec::new();
     for v in variants {
         let label = label_of(v, |k| !is_seed(k));
@@ -282,7 +286,9 @@ fn comparable(variants: &[VariantInfo]) -> Vec<(String, String, String, String, 
             let diff: Vec<&str> = a.keys().filter(|k| a.get(*k) != b.get(*k)).copied().collect();
             if a.len() == b.len() && !diff.is_empty() && (diff.len() == 1 || settings.len() == 2) {
                 let values = |m: &BTreeMap<&str, &str>| diff.iter().map(|k| m[k]).collect::<Vec<_>>().join(",");
-                out.push((diff.join(","), values(a), values(b), la.clone(), lb.clone()));
+                let shared: Vec<String> =
+                    a.iter().filter(|(k, _)| !diff.contains(k)).map(|(k, v)| format!("{k}={v}")).collect();
+                out.push((diff.join(","), values(a), values(b), shared.join(","), la.clone(), lb.clone()));
             }
         }
     }
@@ -293,7 +299,7 @@ fn comparable(variants: &[VariantInfo]) -> Vec<(String, String, String, String, 
 /// NFQ sources): the runs paired on equal seeds, the mean ratio a / b and how often a is lower.
 fn paired(long: &LazyFrame, variants: &[VariantInfo]) -> Result<DataFrame> {
     let mut parts = Vec::new();
-    for (key, va, vb, a, b) in comparable(variants) {
+    for (key, va, vb, within, a, b) in comparable(variants) {
         let side = |setting: &str, name: &str| {
             long.clone().filter(col("setting").eq(lit(setting)).and(col("encoder").eq(lit("random")).not())).select([
                 col("seeds"),
@@ -328,8 +334,12 @@ fn paired(long: &LazyFrame, variants: &[VariantInfo]) -> Result<DataFrame> {
                     lit(key.as_str()).alias("key"),
                     lit(va.as_str()).alias("a"),
                     lit(vb.as_str()).alias("b"),
+                    lit(within.as_str()).alias("within"),
                 ])
-                .select(["key", "a", "b", "encoder", "metric", "target", "pairs", "mean_ratio", "a_lower"].map(col)),
+                .select(
+                    ["key", "a", "b", "within", "encoder", "metric", "target", "pairs", "mean_ratio", "a_lower"]
+                        .map(col),
+                ),
         );
     }
     if parts.is_empty() {
@@ -638,12 +648,14 @@ fn markdown(ctx: &Ctx, table: &DataFrame, pairs: &DataFrame) -> Result<String> {
             s,
             "## Paired comparisons\n\nSettings that differ in one key (or the only two settings), runs paired \
              on equal seeds (shared runs and equal figures left out): the mean of a / b over the pairs, and in how \
-             many pairs a is lower.\n\n| key: a vs b | encoder | metric | target | pairs | mean a / b | a lower |\n| --- | --- | --- | --- | --- | --- | --- |"
+             many pairs a is lower.\n\n| key: a vs b (where both hold) | encoder | metric | target | pairs | mean a / b | a lower |\n| --- | --- | --- | --- | --- | --- | --- |"
         );
+        let within = strings(pairs, "within")?;
         for i in 0..pairs.height() {
+            let at = if within[i].is_empty() { String::new() } else { format!(" ({})", within[i]) };
             let _ = writeln!(
                 s,
-                "| {}: {} vs {} | {} | {} | {} | {} | {:.3} | {} of {} |",
+                "| {}: {} vs {}{at} | {} | {} | {} | {} | {:.3} | {} of {} |",
                 key[i], a[i], b[i], enc[i], metric[i], target[i], n[i], ratio[i], lower[i], n[i]
             );
         }
