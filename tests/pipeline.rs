@@ -504,6 +504,7 @@ fn the_report_aggregates_every_variant_over_seeds() {
     let read = |path: PathBuf| ParquetReader::new(std::fs::File::open(path).unwrap()).finish().unwrap();
     let table = read(e.dir().join("report/report.parquet"));
     let row = table
+        .clone()
         .lazy()
         .filter(
             col("setting")
@@ -536,6 +537,25 @@ fn the_report_aggregates_every_variant_over_seeds() {
     assert_eq!(get("min"), values.iter().copied().fold(f64::INFINITY, f64::min));
     assert_eq!(get("paper"), 0.0002);
     assert!((get("ratio") - mean / 0.0002).abs() < 1e-6);
+    // Figures that do not depend on the seed that varies count once: GTC depends on the
+    // training only (2 of the 4 runs are repeats), the true-state probe on the probe seed only.
+    let n_of = |encoder: &str, metric: &str, target: &str| {
+        let row = table
+            .clone()
+            .lazy()
+            .filter(
+                col("setting")
+                    .eq(lit("probe.hidden=16"))
+                    .and(col("encoder").eq(lit(encoder)))
+                    .and(col("metric").eq(lit(metric)))
+                    .and(col("target").eq(lit(target))),
+            )
+            .collect()
+            .unwrap();
+        row.column("n").unwrap().u32().unwrap().get(0).unwrap()
+    };
+    assert_eq!(n_of("trained", "gtc_mean", "all"), 2);
+    assert_eq!(n_of("true_state", "test_mse", "sin_theta"), 2);
 
     // hidden 16 against 32, paired on the four seed pairs (trainings are shared: no pair).
     let pairs = read(e.dir().join("report/pairs.parquet"));

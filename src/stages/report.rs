@@ -240,9 +240,16 @@ fn stage_file(stage: &str) -> &'static str {
 }
 
 /// Per setting, encoder, metric and target: n, mean, stderr, min, max, paper, ratio.
+///
+/// A figure that does not depend on the seed that varies counts once: GTC and KNN-MSE repeat
+/// for every probe seed of a training, the true-state probe and NFQ's true-state trials for
+/// every training. Equal values of one setting, metric, target and trial are those repeats.
 fn aggregate(long: LazyFrame) -> Result<DataFrame> {
     let keys = ["setting", "task", "camera", "encoder", "metric", "target"].map(col);
+    let distinct: Vec<Expr> =
+        ["setting", "task", "camera", "encoder", "metric", "target", "trial", "value"].map(col).to_vec();
     Ok(long
+        .unique_stable_generic(Some(distinct), UniqueKeepStrategy::First)
         .group_by_stable(keys)
         .agg([
             col("value").count().cast(DataType::Float64).alias("n"),
