@@ -435,7 +435,7 @@ fn bad_sweeps_are_named_with_their_line() {
 #[test]
 fn the_report_pools_nfq_trials_over_runs() {
     use polars::prelude::*;
-    let sweep = "\n[sweep]\n\"nfq.seed\" = [0, 1]\n\n[report]\nstages = [\"nfq\"]\n";
+    let sweep = "\n[sweep]\n\"nfq.seed\" = [0, 1]\n\n[report]\nstages = [\"train\", \"probe\", \"nfq\"]\n";
     let e = Exp::new(&(smoke_text() + sweep));
     run_actions(&e, &[]);
     let read = |path: PathBuf| ParquetReader::new(std::fs::File::open(path).unwrap()).finish().unwrap();

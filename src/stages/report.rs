@@ -163,7 +163,7 @@ fn long_table(ctx: &Ctx, cfg: &ReportConfig) -> Result<LazyFrame> {
             parts.push(match stage.as_str() {
                 "probe" => lf
                     .filter(col("metric").neq(lit("gtc")))
-                    .with_columns([col("value").cast(DataType::Float64), lit(0u32).alias("trial")])
+                    .with_columns([col("value").cast(DataType::Float64), lit(0u32).cast(DataType::UInt32).alias("trial")])
                     .select(long_columns()),
                 "train" => {
                     let one = |metric: &str, value: Expr| {
@@ -171,7 +171,7 @@ fn long_table(ctx: &Ctx, cfg: &ReportConfig) -> Result<LazyFrame> {
                             col("setting").first(),
                             col("seeds").first(),
                             col("run").first(),
-                            lit(0u32).alias("trial"),
+                            lit(0u32).cast(DataType::UInt32).alias("trial"),
                             null_str().alias("task"),
                             null_str().alias("camera"),
                             lit("trained").alias("encoder"),
