@@ -163,7 +163,10 @@ fn long_table(ctx: &Ctx, cfg: &ReportConfig) -> Result<LazyFrame> {
             parts.push(match stage.as_str() {
                 "probe" => lf
                     .filter(col("metric").neq(lit("gtc")))
-                    .with_columns([col("value").cast(DataType::Float64), lit(0u32).cast(DataType::UInt32).alias("trial")])
+                    .with_columns([
+                        col("value").cast(DataType::Float64),
+                        lit(0u32).cast(DataType::UInt32).alias("trial"),
+                    ])
                     .select(long_columns()),
                 "train" => {
                     let one = |metric: &str, value: Expr| {
