@@ -503,18 +503,24 @@ fn the_report_aggregates_every_variant_over_seeds() {
 
     let read = |path: PathBuf| ParquetReader::new(std::fs::File::open(path).unwrap()).finish().unwrap();
     let table = read(e.dir().join("report/report.parquet"));
-    let row = table
-        .clone()
-        .lazy()
-        .filter(
-            col("setting")
-                .eq(lit("probe.hidden=16"))
-                .and(col("encoder").eq(lit("trained")))
-                .and(col("target").eq(lit("sin_theta"))),
-        )
-        .collect()
-        .unwrap();
-    assert_eq!(row.height(), 1, "{row}");
+    // The one row of setting probe.hidden=16 for an encoder, metric and target.
+    let row_of = |encoder: &str, metric: &str, target: &str| {
+        let row = table
+            .clone()
+            .lazy()
+            .filter(
+                col("setting")
+                    .eq(lit("probe.hidden=16"))
+                    .and(col("encoder").eq(lit(encoder)))
+                    .and(col("metric").eq(lit(metric)))
+                    .and(col("target").eq(lit(target))),
+            )
+            .collect()
+            .unwrap();
+        assert_eq!(row.height(), 1, "{row}");
+        row
+    };
+    let row = row_of("trained", "test_mse", "sin_theta");
     let get = |c: &str| row.column(c).unwrap().cast(&DataType::Float64).unwrap().f64().unwrap().get(0).unwrap();
     // The same figures from the four runs' own metrics files.
     let mut values = Vec::new();
@@ -540,19 +546,7 @@ fn the_report_aggregates_every_variant_over_seeds() {
     // Figures that do not depend on the seed that varies count once: GTC depends on the
     // training only (2 of the 4 runs are repeats), the true-state probe on the probe seed only.
     let n_of = |encoder: &str, metric: &str, target: &str| {
-        let row = table
-            .clone()
-            .lazy()
-            .filter(
-                col("setting")
-                    .eq(lit("probe.hidden=16"))
-                    .and(col("encoder").eq(lit(encoder)))
-                    .and(col("metric").eq(lit(metric)))
-                    .and(col("target").eq(lit(target))),
-            )
-            .collect()
-            .unwrap();
-        row.column("n").unwrap().u32().unwrap().get(0).unwrap()
+        row_of(encoder, metric, target).column("n").unwrap().u32().unwrap().get(0).unwrap()
     };
     assert_eq!(n_of("trained", "gtc_mean", "all"), 2);
     assert_eq!(n_of("true_state", "test_mse", "sin_theta"), 2);
