@@ -1,6 +1,7 @@
 //! The dense MLP: fully connected layers on plain f32 slices on the calling thread. It is the
 //! probe's regressor (ReLU, Adam on mean squared error) and NFQ's Q-network (sigmoid, Rprop on
-//! the taken actions' squared error).
+//! the taken actions' squared error, its full-batch gradient fused in
+//! [`crate::model::full_batch`]).
 //!
 //! Why not candle: at these sizes (256 units, batches of 256) its per-op dispatch and the
 //! barrier its thread pool spins on cost several times the arithmetic (78% of a probe's time

@@ -4,6 +4,7 @@
 
 pub mod adam;
 pub mod encoder;
+pub mod full_batch;
 pub mod mlp;
 pub mod priors;
 pub mod rprop;

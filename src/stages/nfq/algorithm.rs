@@ -28,7 +28,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::model::mlp::{Activation, Mlp, Scratch};
+use crate::model::full_batch::FullBatch;
+use crate::model::mlp::{Activation, Mlp};
 use crate::model::rprop::Rprop;
 
 /// A control problem with discrete actions, seen through some state representation.
@@ -308,6 +309,8 @@ impl NfqConfig {
 pub struct QNet {
     pub net: Mlp,
     pub scale: f64,
+    /// The fit's buffers, kept across a trial's fits.
+    scratch: FullBatch,
 }
 
 impl QNet {
@@ -315,7 +318,7 @@ impl QNet {
     pub fn new(d_in: usize, hidden: usize, layers: usize, n_actions: usize, scale: f64, seed: u64) -> Result<QNet> {
         let sizes: Vec<usize> = std::iter::once(d_in).chain((0..layers).map(|_| hidden)).chain([n_actions]).collect();
         let net = Mlp::new(&sizes, Activation::Sigmoid, &mut ChaCha8Rng::seed_from_u64(seed));
-        Ok(QNet { net, scale })
+        Ok(QNet { net, scale, scratch: FullBatch::default() })
     }
 
     /// Q-values (in rescaled-return units) of `n` states, row-major n x actions.
@@ -380,18 +383,16 @@ pub fn fit(q: &mut QNet, batch: &[Transition], targets: &[f64], epochs: usize, s
         .collect();
     let mut rprop = Rprop::new(&q.net, steps.0 as f32, steps.1 as f32);
     let mut loss_value = 0.0;
-    let mut scratch = Scratch::default();
     for _ in 0..epochs {
-        let (loss, grads) = q.net.gradient(&mut scratch, &x, n, |first, pred| {
-            let mut d = vec![0.0; pred.len()];
+        let (loss, grads) = q.scratch.gradient(&q.net, &x, n, |first, pred, grad| {
             let mut loss = 0.0;
-            for (i, row) in d.chunks_mut(n_actions).enumerate() {
+            for (i, (p, g)) in pred.chunks(n_actions).zip(grad.chunks_mut(n_actions)).enumerate() {
                 let (j, y) = y[first + i];
-                let err = pred[j - (first * n_actions)] - y;
+                let err = p[j % n_actions] - y;
                 loss += err * err;
-                row[j % n_actions] = 2.0 * err / n as f32;
+                g[j % n_actions] = 2.0 * err / n as f32;
             }
-            (loss / n as f32, d)
+            loss / n as f32
         });
         loss_value = loss as f64;
         rprop.step(&mut q.net, grads);
