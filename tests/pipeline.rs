@@ -523,19 +523,24 @@ fn the_report_aggregates_every_variant_over_seeds() {
     let row = row_of("trained", "test_mse", "sin_theta");
     let get = |c: &str| row.column(c).unwrap().cast(&DataType::Float64).unwrap().f64().unwrap().get(0).unwrap();
     // The same figures from the four runs' own metrics files.
-    let mut values = Vec::new();
-    for t in 0..2 {
-        for p in 0..2 {
-            let m = read(e.dir().join(format!("probe@train.seed={t},probe.seed={p},probe.hidden=16/metrics.parquet")));
-            let m = m
-                .lazy()
-                .filter(col("encoder").eq(lit("trained")).and(col("target").eq(lit("sin_theta"))))
-                .filter(col("metric").eq(lit("test_mse")))
-                .collect()
-                .unwrap();
-            values.push(m.column("value").unwrap().f64().unwrap().get(0).unwrap());
+    let sin_theta = |hidden: usize| {
+        let mut values = Vec::new();
+        for t in 0..2 {
+            for p in 0..2 {
+                let stage = format!("probe@train.seed={t},probe.seed={p},probe.hidden={hidden}");
+                let m = read(e.dir().join(format!("{stage}/metrics.parquet")));
+                let m = m
+                    .lazy()
+                    .filter(col("encoder").eq(lit("trained")).and(col("target").eq(lit("sin_theta"))))
+                    .filter(col("metric").eq(lit("test_mse")))
+                    .collect()
+                    .unwrap();
+                values.push(m.column("value").unwrap().f64().unwrap().get(0).unwrap());
+            }
         }
-    }
+        values
+    };
+    let values = sin_theta(16);
     let mean = values.iter().sum::<f64>() / 4.0;
     let sd = (values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / 3.0).sqrt();
     assert_eq!(get("n"), 4.0);
@@ -559,6 +564,21 @@ fn the_report_aggregates_every_variant_over_seeds() {
     assert!(n.iter().all(|v| v == Some(4)), "{pairs}");
     let metrics: Vec<Option<&str>> = pairs.column("metric").unwrap().str().unwrap().iter().collect();
     assert!(!metrics.contains(&Some("train_steps")));
+    // The sin θ pair against the runs' own figures: the mean of the ratios and the ratio of
+    // the means.
+    let pair = pairs
+        .clone()
+        .lazy()
+        .filter(col("encoder").eq(lit("trained")).and(col("metric").eq(lit("test_mse"))))
+        .filter(col("target").eq(lit("sin_theta")))
+        .collect()
+        .unwrap();
+    let (a, b) = (sin_theta(16), sin_theta(32));
+    let pair_value = |c: &str| pair.column(c).unwrap().f64().unwrap().get(0).unwrap();
+    let mean_ratio = a.iter().zip(&b).map(|(a, b)| a / b).sum::<f64>() / 4.0;
+    assert!((pair_value("mean_ratio") - mean_ratio).abs() < 1e-9, "{pair}");
+    let of_means = a.iter().sum::<f64>() / b.iter().sum::<f64>();
+    assert!((pair_value("ratio_of_means") - of_means).abs() < 1e-9, "{pair}");
     let md = std::fs::read_to_string(e.dir().join("report/report.md")).unwrap();
     assert!(
         md.contains("| sin_theta |") && md.contains("## Training") && md.contains("probe.hidden: 16 vs 32"),

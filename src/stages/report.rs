@@ -306,7 +306,8 @@ fn comparable(variants: &[VariantInfo]) -> Vec<(String, String, String, String, 
 }
 
 /// For each comparable pair of settings, per metric and target of the trained encoder (and
-/// NFQ sources): the runs paired on equal seeds, the mean ratio a / b and how often a is lower.
+/// NFQ sources): the runs paired on equal seeds, the mean ratio a / b, the ratio of the means
+/// (finite where some b is 0, as an NFQ return can be) and how often a is lower.
 fn paired(long: &LazyFrame, variants: &[VariantInfo]) -> Result<DataFrame> {
     let mut parts = Vec::new();
     for (key, va, vb, within, a, b) in comparable(variants) {
@@ -338,6 +339,7 @@ fn paired(long: &LazyFrame, variants: &[VariantInfo]) -> Result<DataFrame> {
                 .agg([
                     col("ratio").count().cast(DataType::UInt32).alias("pairs"),
                     col("ratio").mean().alias("mean_ratio"),
+                    (col("a").mean() / col("b").mean()).alias("ratio_of_means"),
                     col("a_lower").sum().alias("a_lower"),
                 ])
                 .with_columns([
@@ -347,8 +349,20 @@ fn paired(long: &LazyFrame, variants: &[VariantInfo]) -> Result<DataFrame> {
                     lit(within.as_str()).alias("within"),
                 ])
                 .select(
-                    ["key", "a", "b", "within", "encoder", "metric", "target", "pairs", "mean_ratio", "a_lower"]
-                        .map(col),
+                    [
+                        "key",
+                        "a",
+                        "b",
+                        "within",
+                        "encoder",
+                        "metric",
+                        "target",
+                        "pairs",
+                        "mean_ratio",
+                        "ratio_of_means",
+                        "a_lower",
+                    ]
+                    .map(col),
                 ),
         );
     }
@@ -654,19 +668,33 @@ fn markdown(ctx: &Ctx, table: &DataFrame, pairs: &DataFrame) -> Result<String> {
         let (key, a, b) = (strings(pairs, "key")?, strings(pairs, "a")?, strings(pairs, "b")?);
         let (enc, metric, target) = (strings(pairs, "encoder")?, strings(pairs, "metric")?, strings(pairs, "target")?);
         let (n, ratio, lower) = (floats(pairs, "pairs")?, floats(pairs, "mean_ratio")?, floats(pairs, "a_lower")?);
+        let of_means = floats(pairs, "ratio_of_means")?;
+        let show = |v: f64| if v.is_finite() { format!("{v:.3}") } else { "—".into() };
         let _ = writeln!(
             s,
             "## Paired comparisons\n\nSettings that differ in one key (or the only two settings), runs paired \
-             on equal seeds (shared runs and equal figures left out): the mean of a / b over the pairs, and in how \
-             many pairs a is lower.\n\n| key: a vs b (where both hold) | encoder | metric | target | pairs | mean a / b | a lower |\n| --- | --- | --- | --- | --- | --- | --- |"
+             on equal seeds (shared runs and equal figures left out): the mean of a / b over the pairs (— where \
+             some b is 0), the mean of a over the mean of b, and in how many pairs a is lower.\n\n| key: a vs b \
+             (where both hold) | encoder | metric | target | pairs | mean a / b | mean a / mean b | a lower |\n| --- \
+             | --- | --- | --- | --- | --- | --- | --- |"
         );
         let within = strings(pairs, "within")?;
         for i in 0..pairs.height() {
             let at = if within[i].is_empty() { String::new() } else { format!(" ({})", within[i]) };
             let _ = writeln!(
                 s,
-                "| {}: {} vs {}{at} | {} | {} | {} | {} | {:.3} | {} of {} |",
-                key[i], a[i], b[i], enc[i], metric[i], target[i], n[i], ratio[i], lower[i], n[i]
+                "| {}: {} vs {}{at} | {} | {} | {} | {} | {} | {} | {} of {} |",
+                key[i],
+                a[i],
+                b[i],
+                enc[i],
+                metric[i],
+                target[i],
+                n[i],
+                show(ratio[i]),
+                show(of_means[i]),
+                lower[i],
+                n[i]
             );
         }
         s.push('\n');
