@@ -170,7 +170,7 @@ impl Mlp {
         let ranges: Vec<(usize, usize)> = (0..n).step_by(CHUNK).map(|a| (a, (a + CHUNK).min(n))).collect();
         scratch.chunks.resize_with(ranges.len(), ChunkScratch::default);
         let chunks = &mut scratch.chunks[..ranges.len()];
-        // One chunk (the probe's batches, NFQ's first epochs) runs on the calling thread: handing
+        // One chunk (the probe's batches) runs on the calling thread: handing
         // it to the pool would only add a round trip.
         if ranges.len() > 1 {
             chunks.par_iter_mut().zip(&ranges).for_each(chunk);
