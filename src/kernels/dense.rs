@@ -59,9 +59,20 @@ pub fn tile(
     }
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx512f") {
+        // One function per tile shape (rows, vectors), so each keeps its accumulators in
+        // registers.
+        macro_rules! shapes {
+            ($($r:literal)*) => {
+                match (rows, nv) {
+                    $(($r, 1) => avx512::tile::<$r, 1>(k, a, b, ldb, c, ldc, init),
+                      ($r, 2) => avx512::tile::<$r, 2>(k, a, b, ldb, c, ldc, init),)*
+                    _ => unreachable!("tile shapes are checked above"),
+                }
+            };
+        }
         // SAFETY: the CPU has AVX-512F and every index the tile reaches is inside the slices
         // (asserted above).
-        unsafe { avx512::tile(rows, nv, k, a, b, ldb, c, ldc, init) };
+        unsafe { shapes!(1 2 3 4 5 6 7 8 9 10 11 12) };
         return;
     }
     portable(rows, nv, k, a, b, ldb, c, ldc, init);
@@ -102,37 +113,9 @@ mod avx512 {
 
     use super::{Init, LANES, Strided};
 
-    /// Dispatches to the tile shape: one function per (rows, vectors), so each keeps its
-    /// accumulators in registers.
-    #[allow(clippy::too_many_arguments)]
+    /// The tile of R rows by V vectors.
     #[target_feature(enable = "avx512f")]
-    pub unsafe fn tile(
-        rows: usize,
-        nv: usize,
-        k: usize,
-        a: Strided,
-        b: &[f32],
-        ldb: usize,
-        c: &mut [f32],
-        ldc: usize,
-        init: Init,
-    ) {
-        macro_rules! shapes {
-            ($($r:literal)*) => {
-                match (rows, nv) {
-                    $(($r, 1) => shaped::<$r, 1>(k, a, b, ldb, c, ldc, init),
-                      ($r, 2) => shaped::<$r, 2>(k, a, b, ldb, c, ldc, init),)*
-                    _ => unreachable!("tile shapes are checked by the caller"),
-                }
-            };
-        }
-        // SAFETY: as the caller's.
-        unsafe { shapes!(1 2 3 4 5 6 7 8 9 10 11 12) }
-    }
-
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn shaped<const R: usize, const V: usize>(
+    pub unsafe fn tile<const R: usize, const V: usize>(
         k: usize,
         a: Strided,
         b: &[f32],

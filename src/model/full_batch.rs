@@ -16,7 +16,7 @@
 use rayon::prelude::*;
 
 use crate::kernels::dense::{Init, LANES, MR, Strided, tile};
-use crate::kernels::sigmoid::{TINY, sigmoid};
+use crate::kernels::sigmoid::sigmoid;
 use crate::model::mlp::{Activation, Gradients, Mlp};
 
 /// Rows per block.
@@ -230,29 +230,20 @@ fn column_sums(delta: &[f32], n: usize, db: &mut [f32]) {
     }
 }
 
-/// g <- g a (1 - a), the gradient through a sigmoid whose output is `a`, flushed below
-/// [`TINY`] as the dense MLP's own backward pass does.
+/// The gradient through the sigmoid whose output is `a` ([`Activation::backward`], vectorised).
 fn sigmoid_backward(g: &mut [f32], a: &[f32]) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx512f") {
         // SAFETY: the CPU has AVX-512F (checked just above).
         return unsafe { sigmoid_backward_avx512(g, a) };
     }
-    sigmoid_backward_loop(g, a)
+    Activation::Sigmoid.backward(g, a)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn sigmoid_backward_avx512(g: &mut [f32], a: &[f32]) {
-    sigmoid_backward_loop(g, a)
-}
-
-#[inline(always)]
-fn sigmoid_backward_loop(g: &mut [f32], a: &[f32]) {
-    for (g, a) in g.iter_mut().zip(a) {
-        let d = *g * (a * (1.0 - a));
-        *g = if d.abs() < TINY { 0.0 } else { d };
-    }
+    Activation::Sigmoid.backward(g, a)
 }
 
 /// The buffers and laid-out weights of [`FullBatch::gradient`], kept from one call to the

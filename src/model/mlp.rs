@@ -34,7 +34,9 @@ impl Activation {
     }
 
     /// Turns the gradient at a layer's output `a` into the gradient at its pre-activation.
-    fn backward(self, g: &mut [f32], a: &[f32]) {
+    /// Inlined, so that the fused gradient's AVX-512 build of it vectorises.
+    #[inline(always)]
+    pub(crate) fn backward(self, g: &mut [f32], a: &[f32]) {
         match self {
             Activation::Relu => g.iter_mut().zip(a).for_each(|(g, a)| {
                 if *a <= 0.0 {

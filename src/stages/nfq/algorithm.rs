@@ -375,22 +375,18 @@ pub fn fit(q: &mut QNet, batch: &[Transition], targets: &[f64], epochs: usize, s
     let n = batch.len();
     let x: Vec<f32> = batch.iter().flat_map(|t| t.state.iter().copied()).collect();
     let n_actions = *q.net.sizes.last().unwrap();
-    let y: Vec<(usize, f32)> = batch
-        .iter()
-        .zip(targets)
-        .enumerate()
-        .map(|(i, (t, y))| (i * n_actions + t.action, (y / q.scale) as f32))
-        .collect();
+    // Per transition, the action taken and its target.
+    let y: Vec<(usize, f32)> = batch.iter().zip(targets).map(|(t, y)| (t.action, (y / q.scale) as f32)).collect();
     let mut rprop = Rprop::new(&q.net, steps.0 as f32, steps.1 as f32);
     let mut loss_value = 0.0;
     for _ in 0..epochs {
         let (loss, grads) = q.scratch.gradient(&q.net, &x, n, |first, pred, grad| {
             let mut loss = 0.0;
             for (i, (p, g)) in pred.chunks(n_actions).zip(grad.chunks_mut(n_actions)).enumerate() {
-                let (j, y) = y[first + i];
-                let err = p[j % n_actions] - y;
+                let (a, y) = y[first + i];
+                let err = p[a] - y;
                 loss += err * err;
-                g[j % n_actions] = 2.0 * err / n as f32;
+                g[a] = 2.0 * err / n as f32;
             }
             loss / n as f32
         });
