@@ -1,6 +1,7 @@
 //! NFQ learns on problems whose answer is known; its targets are what the docs say.
 
 use pve::data::task::Task;
+use pve::model::rprop::Rprop;
 use pve::stages::nfq::algorithm::{self, Env, NfqConfig, Outcome, QNet, Transition};
 
 /// A chain of `n` cells; actions left / stay / right; reward pos / (n - 1) per decision (1 in
@@ -142,7 +143,8 @@ fn fit_reduces_the_error_on_the_taken_actions_only() {
             .sum::<f64>()
     };
     let before = err(&q);
-    algorithm::fit(&mut q, &batch, &targets, 200, (0.01, 1.0)).unwrap();
+    let mut rprop = Rprop::new(&q.net, 0.01, 1.0);
+    algorithm::fit(&mut q, &batch, &targets, 200, &mut rprop).unwrap();
     let after = err(&q);
     assert!(after < 0.05 * before && after < 0.01, "squared error {before} -> {after}");
 
@@ -155,7 +157,8 @@ fn fit_reduces_the_error_on_the_taken_actions_only() {
     };
     let hidden = |q: &QNet| q.net.weights[0].clone();
     let (w0, b0, h0) = (out(&q).0, out(&q).1, hidden(&q));
-    algorithm::fit(&mut q, &on0, &targets, 20, (0.01, 1.0)).unwrap();
+    let mut rprop = Rprop::new(&q.net, 0.01, 1.0);
+    algorithm::fit(&mut q, &on0, &targets, 20, &mut rprop).unwrap();
     let (w1, b1) = out(&q);
     for r in 0..16 {
         assert_ne!(w0[r][0], w1[r][0], "action 0's weights are fitted");
@@ -163,6 +166,39 @@ fn fit_reduces_the_error_on_the_taken_actions_only() {
     }
     assert_eq!((b0[1], b0[2]), (b1[1], b1[2]));
     assert_ne!(h0, hidden(&q));
+}
+
+/// A fit that goes on from the last fit's Rprop state continues where that fit stopped; a
+/// restarted Rprop first moves every weight by its initial step, which undoes much of a
+/// fitted network (why the tuned preset carries the step sizes, `rprop_warm_start`).
+#[test]
+fn a_warm_started_rprop_keeps_a_fitted_network_fitted() {
+    let batch: Vec<Transition> = (0..40)
+        .map(|i| {
+            let x = i as f32 / 40.0;
+            Transition {
+                state: vec![x, (6.0 * x).sin()],
+                action: i % 3,
+                rescaled: 0.0,
+                next: vec![0.0; 2],
+                terminal: true,
+            }
+        })
+        .collect();
+    let targets: Vec<f64> = batch.iter().map(|t| -0.5 - 0.4 * t.state[1] as f64 * t.state[0] as f64).collect();
+    let mut fitted = QNet::new(2, 32, 2, 3, 1.0, 4).unwrap();
+    let mut rprop = Rprop::new(&fitted.net, 0.01, 1.0);
+    let first = algorithm::fit(&mut fitted, &batch, &targets, 300, &mut rprop).unwrap();
+    assert!(first < 2e-3, "the first fit reaches a loss of {first}");
+    // One more Rprop epoch each way: the loss reported is the one before that epoch's step,
+    // so two epochs show the first step's effect.
+    let (mut warm, mut cold) = (QNet::new(2, 32, 2, 3, 1.0, 0).unwrap(), QNet::new(2, 32, 2, 3, 1.0, 0).unwrap());
+    (warm.net, cold.net) = (fitted.net.clone(), fitted.net.clone());
+    let after_warm = algorithm::fit(&mut warm, &batch, &targets, 2, &mut rprop).unwrap();
+    let mut restarted = Rprop::new(&cold.net, 0.01, 1.0);
+    let after_cold = algorithm::fit(&mut cold, &batch, &targets, 2, &mut restarted).unwrap();
+    assert!(after_warm <= 1.05 * first, "warm: {first} -> {after_warm}");
+    assert!(after_cold > 100.0 * first, "restarted: {first} -> {after_cold}");
 }
 
 #[test]
@@ -332,7 +368,7 @@ fn presets_fill_their_keys_and_explicit_keys_win() {
         (paper.episodes_per_epoch, paper.random_starts, paper.discount, paper.horizon_terminal),
         (Some(1), Some(0.0), Some(1.0), Some(true))
     );
-    assert_eq!(paper.learn_from_evaluation, Some(false));
+    assert_eq!((paper.learn_from_evaluation, paper.rprop_warm_start), (Some(false), Some(false)));
     let tuned: NfqConfig = toml::from_str("discount = 0.9").unwrap();
     let tuned = tuned.resolve(Task::Pendulum);
     assert_eq!(tuned.preset, "tuned");
@@ -340,7 +376,7 @@ fn presets_fill_their_keys_and_explicit_keys_win() {
         (tuned.episodes_per_epoch, tuned.random_starts, tuned.discount, tuned.horizon_terminal),
         (Some(3), Some(1.0), Some(0.9), Some(false))
     );
-    assert_eq!(tuned.learn_from_evaluation, Some(true));
+    assert_eq!((tuned.learn_from_evaluation, tuned.rprop_warm_start), (Some(true), Some(true)));
     let e = toml::from_str::<NfqConfig>("dicount = 0.9").unwrap_err().to_string();
     assert!(e.contains("dicount"), "{e}");
 }

@@ -13,7 +13,8 @@
 //!   exploration (from the control start, or from random states of the task), adds their
 //!   transitions to one batch (optionally with hint-to-goal transitions), then runs
 //!   `iterations` Q-iterations (targets from the current network, then `fit_epochs`
-//!   full-batch Rprop epochs, warm-started from the current weights), then evaluates the
+//!   full-batch Rprop epochs, warm-started from the current weights and, with
+//!   `rprop_warm_start`, from the last fit's Rprop step sizes), then evaluates the
 //!   greedy policy from the control start; with `learn_from_evaluation` that episode joins
 //!   the batch too, so the control start is always in the data. The paper's "We trained it
 //!   two times for 30 episodes after each training epoch" is read as 2 Q-iterations of 30
@@ -80,8 +81,9 @@ pub struct Transition {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct NfqConfig {
-    /// The defaults of `episodes_per_epoch`, `random_starts`, `discount`, `horizon_terminal`
-    /// and `learn_from_evaluation` (see [`PRESETS`]); keys set beside it win.
+    /// The defaults of `episodes_per_epoch`, `random_starts`, `discount`, `horizon_terminal`,
+    /// `learn_from_evaluation` and `rprop_warm_start` (see [`PRESETS`]); keys set beside it
+    /// win.
     pub preset: String,
     /// Base seed; trial i uses seed + i for every state source (same seeds across sources).
     pub seed: u64,
@@ -138,6 +140,12 @@ pub struct NfqConfig {
     /// Rprop's initial and largest step size (Riedmiller's usual: 0.1 and 50).
     pub rprop_step0: f64,
     pub rprop_step_max: f64,
+    /// Whether each fit goes on from the previous fit's Rprop state (every weight's step size
+    /// and last gradient sign) instead of starting every step size at `rprop_step0`. A
+    /// restarted Rprop's first step moves every weight by `rprop_step0` at once, which can
+    /// throw a good greedy policy away after each epoch; the weights themselves are
+    /// warm-started either way. Default: the preset's.
+    pub rprop_warm_start: Option<bool>,
     /// Beam width of the optimal reference's search (`optimal.rs`; default: the task's, 0 =
     /// no reference).
     pub optimal_width: Option<usize>,
@@ -171,6 +179,7 @@ impl Default for NfqConfig {
             hints: 0,
             horizon_terminal: None,
             learn_from_evaluation: None,
+            rprop_warm_start: None,
             rprop_step0: 0.01,
             rprop_step_max: 1.0,
             input_scaling: "per_dimension".into(),
@@ -186,13 +195,15 @@ pub struct Preset {
     pub discount: f64,
     pub horizon_terminal: bool,
     pub learn_from_evaluation: bool,
+    pub rprop_warm_start: bool,
 }
 
-/// "tuned" (the default): what comes closest to the optimal reference on the pendulum from the
-/// true state (`docs/nfq-experiments.md`): three exploration episodes per epoch, each from a
-/// random state of the task, a discount of 0.95 per decision, no terminal horizon, and the
-/// greedy evaluation episode in the batch. "paper": the paper's literal reading: one episode
-/// per epoch from the control start, no discounting, the episode's last transition terminal.
+/// "tuned" (the default): what comes within a few percent of the optimal reference on the
+/// pendulum from the true state (`docs/nfq-experiments.md`): three exploration episodes per epoch, each from a
+/// random state of the task, a discount of 0.95 per decision, no terminal horizon, the
+/// greedy evaluation episode in the batch, and Rprop's step sizes carried from fit to fit.
+/// "paper": the paper's literal reading: one episode per epoch from the control start, no
+/// discounting, the episode's last transition terminal, Rprop restarted at every fit.
 pub const PRESETS: [(&str, Preset); 2] = [
     (
         "tuned",
@@ -202,6 +213,7 @@ pub const PRESETS: [(&str, Preset); 2] = [
             discount: 0.95,
             horizon_terminal: false,
             learn_from_evaluation: true,
+            rprop_warm_start: true,
         },
     ),
     (
@@ -212,6 +224,7 @@ pub const PRESETS: [(&str, Preset); 2] = [
             discount: 1.0,
             horizon_terminal: true,
             learn_from_evaluation: false,
+            rprop_warm_start: false,
         },
     ),
 ];
@@ -250,6 +263,9 @@ impl NfqConfig {
     pub fn learn_from_evaluation(&self) -> bool {
         self.learn_from_evaluation.unwrap_or(self.preset_or_tuned().learn_from_evaluation)
     }
+    pub fn rprop_warm_start(&self) -> bool {
+        self.rprop_warm_start.unwrap_or(self.preset_or_tuned().rprop_warm_start)
+    }
 
     /// Fills task and preset defaults, so stamps and artifacts record the values used.
     pub fn resolve(mut self, task: crate::data::task::Task) -> NfqConfig {
@@ -258,6 +274,7 @@ impl NfqConfig {
         self.discount = Some(self.discount());
         self.horizon_terminal = Some(self.horizon_terminal());
         self.learn_from_evaluation = Some(self.learn_from_evaluation());
+        self.rprop_warm_start = Some(self.rprop_warm_start());
         self.horizon.get_or_insert(task.control_horizon());
         self.action_repeat.get_or_insert(task.action_repeat());
         self.optimal_width.get_or_insert(task.optimal_width());
@@ -399,15 +416,14 @@ pub fn targets(q: &QNet, batch: &[Transition], discount: f64, max_cost: f64) -> 
 }
 
 /// Full-batch iRprop- on the squared error of Q(s, a) / scale against target / scale (the
-/// taken action's output only); the step sizes restart at every fit, the weights do not (warm
-/// start).
-pub fn fit(q: &mut QNet, batch: &[Transition], targets: &[f64], epochs: usize, steps: (f64, f64)) -> Result<f64> {
+/// taken action's output only), from the network's current weights and `rprop`'s current
+/// step sizes.
+pub fn fit(q: &mut QNet, batch: &[Transition], targets: &[f64], epochs: usize, rprop: &mut Rprop) -> Result<f64> {
     let n = batch.len();
     let x: Vec<f32> = batch.iter().flat_map(|t| t.state.iter().copied()).collect();
     let n_actions = *q.net.sizes.last().unwrap();
     // Per transition, the action taken and its target.
     let y: Vec<(usize, f32)> = batch.iter().zip(targets).map(|(t, y)| (t.action, (y / q.scale) as f32)).collect();
-    let mut rprop = Rprop::new(&q.net, steps.0 as f32, steps.1 as f32);
     let mut loss_value = 0.0;
     for _ in 0..epochs {
         let (loss, grads) = q.scratch.gradient(&q.net, &x, n, |first, pred, grad| {
@@ -487,6 +503,8 @@ pub fn run_trial(
     let mut results = Vec::with_capacity(cfg.epochs);
     let start = std::time::Instant::now();
     let mut fit_seconds = 0.0;
+    let new_rprop = |q: &QNet| Rprop::new(&q.net, cfg.rprop_step0 as f32, cfg.rprop_step_max as f32);
+    let mut rprop = new_rprop(&q);
     for epoch in 0..cfg.epochs {
         let fraction = cfg.random_starts();
         for _ in 0..cfg.episodes_per_epoch() {
@@ -507,7 +525,10 @@ pub fn run_trial(
         let fit_start = std::time::Instant::now();
         for _ in 0..cfg.iterations {
             let t = targets(&q, &batch, cfg.discount(), env.max_cost())?;
-            loss = fit(&mut q, &batch, &t, cfg.fit_epochs, (cfg.rprop_step0, cfg.rprop_step_max))?;
+            if !cfg.rprop_warm_start() {
+                rprop = new_rprop(&q);
+            }
+            loss = fit(&mut q, &batch, &t, cfg.fit_epochs, &mut rprop)?;
         }
         fit_seconds += fit_start.elapsed().as_secs_f64();
         let (eval, ret) = episode(env, &q, 0.0, false, &mut rng)?;
