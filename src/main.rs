@@ -278,6 +278,9 @@ struct DataArgs {
     /// Episodes per MCAP file.
     #[arg(long, default_value_t = 100)]
     episodes_per_file: u32,
+    /// Control steps each random action is held before the next is drawn.
+    #[arg(long, default_value_t = 1)]
+    action_hold: u32,
 }
 
 impl DataArgs {
@@ -290,6 +293,7 @@ impl DataArgs {
             size: self.size,
             seed: self.seed,
             episodes_per_file: self.episodes_per_file,
+            action_hold: self.action_hold,
         }
     }
 }

@@ -18,7 +18,16 @@ use pve::stages::collect::{self, CollectOptions, Shard};
 use sha2::{Digest, Sha256};
 
 fn small(task: Task, camera: &str) -> CollectArgs {
-    CollectArgs { task, camera: camera.into(), episodes: 6, steps: 5, size: 24, seed: 7, episodes_per_file: 2 }
+    CollectArgs {
+        task,
+        camera: camera.into(),
+        episodes: 6,
+        steps: 5,
+        size: 24,
+        seed: 7,
+        episodes_per_file: 2,
+        action_hold: 1,
+    }
 }
 
 fn opts(workers: usize, shard: Option<Shard>) -> CollectOptions {
@@ -59,7 +68,7 @@ fn digest_dir(dir: &Path, prefix: &str) -> Vec<(String, String)> {
 fn every_view_renders_a_visible_moving_scene() {
     for (task, camera) in all_views() {
         let mut sim = Simulator::with_camera(task, camera, 32).unwrap();
-        let ep = episode::record(&mut sim, 3, 0, 6, 32).unwrap();
+        let ep = episode::record(&mut sim, 3, 0, 6, 32, 1).unwrap();
         for t in 0..ep.steps {
             let (mean, std) = stats(ep.image(t));
             assert!(mean > 30.0, "{task}/{camera}: frame {t} is nearly black (mean {mean:.1})");
@@ -79,8 +88,8 @@ fn every_view_renders_a_visible_moving_scene() {
 fn cartpole_cameras_see_differently() {
     let mut moving = Simulator::with_camera(Task::Cartpole, "moving", 32).unwrap();
     let mut fixed = Simulator::with_camera(Task::Cartpole, "static", 32).unwrap();
-    let a = episode::record(&mut moving, 1, 0, 3, 32).unwrap();
-    let b = episode::record(&mut fixed, 1, 0, 3, 32).unwrap();
+    let a = episode::record(&mut moving, 1, 0, 3, 32, 1).unwrap();
+    let b = episode::record(&mut fixed, 1, 0, 3, 32, 1).unwrap();
     assert_eq!(a.qpos, b.qpos, "same seed must give the same physics whatever the camera");
     let d = differing_pixels(a.image(0), b.image(0));
     assert!(d > 32 * 32 / 4, "moving and static views differ in only {d} pixels");
@@ -143,7 +152,7 @@ fn reader_returns_what_was_recorded_and_physics_replays() {
 
         let mut sim = Simulator::with_camera(task, camera, 24).unwrap();
         for ep in &read {
-            let direct = episode::record(&mut sim, args.seed, ep.id, 5, 24).unwrap();
+            let direct = episode::record(&mut sim, args.seed, ep.id, 5, 24, 1).unwrap();
             assert_eq!(&direct, ep, "{task}/{camera}: episode {} differs after the round trip", ep.id);
 
             let replay = episode::resimulate(task, ep).unwrap();
@@ -162,6 +171,36 @@ fn reader_returns_what_was_recorded_and_physics_replays() {
         let starts: Vec<f64> = read.iter().map(|e| e.qpos(0)[0]).collect();
         assert!(starts.windows(2).all(|w| w[0] != w[1]), "{task}: episodes share a start");
     }
+}
+
+#[test]
+fn held_actions_change_only_where_a_block_starts_and_the_hold_is_recorded() {
+    let tmp = tempfile::tempdir().unwrap();
+    let held = CollectArgs { steps: 7, action_hold: 3, episodes: 2, ..small(Task::Cartpole, "moving") };
+    let every = CollectArgs { action_hold: 1, ..held.clone() };
+    let (a, b) = (tmp.path().join("held"), tmp.path().join("every"));
+    collect::collect(&held, &a, &opts(2, None)).unwrap();
+    collect::collect(&every, &b, &opts(2, None)).unwrap();
+    let (ha, eb) = (Dataset::open(&a).unwrap().read_all().unwrap(), Dataset::open(&b).unwrap().read_all().unwrap());
+    for (h, e) in ha.iter().zip(&eb) {
+        for t in [1, 2, 4, 5] {
+            assert_eq!(h.action(t), h.action(t - 1), "episode {}: the action changed inside a block at step {t}", h.id);
+        }
+        for t in [3, 6] {
+            assert_ne!(h.action(t), h.action(t - 1), "episode {}: no new action where a block starts (step {t})", h.id);
+        }
+        // The same stream: the first draw, the start and the first step's physics agree.
+        assert_eq!(h.action(0), e.action(0));
+        assert_eq!((h.qpos(1), h.qvel(1)), (e.qpos(1), e.qvel(1)));
+        assert_ne!(h.action(1), e.action(1), "drawing every step must differ from holding");
+    }
+    let json = |d: &Path| std::fs::read_to_string(d.join("dataset.json")).unwrap();
+    assert!(json(&a).contains("\"action_hold\": 3"), "dataset.json must record the hold: {}", json(&a));
+    assert!(
+        !json(&b).contains("action_hold"),
+        "a hold of 1 is left out, so older datasets keep their bytes: {}",
+        json(&b)
+    );
 }
 
 #[test]
@@ -245,6 +284,8 @@ fn bad_collect_arguments_are_clear_errors() {
     run(&["--task", "pendulum", "--size", "100000"], "out of range");
     run(&["--task", "pendulum", "--episodes", "0"], "episodes = 0");
     run(&["--task", "pendulum", "--shard", "3/3"], "shard '3/3'");
+    run(&["--task", "pendulum", "--action-hold", "0"], "action_hold = 0");
+    run(&["--task", "pendulum", "--action-hold", "4"], "action_hold = 4: expected 1 to steps (3)");
     assert!(!out.exists(), "a rejected collect must not create its output directory");
 
     std::fs::create_dir_all(&out).unwrap();

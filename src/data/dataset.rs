@@ -28,6 +28,19 @@ pub struct CollectArgs {
     pub size: u32,
     pub seed: u64,
     pub episodes_per_file: u32,
+    /// Control steps each random action is held before the next is drawn. Left out of the
+    /// serialised arguments at 1 (every step draws), so datasets collected before the key
+    /// existed keep their bytes and fingerprints.
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub action_hold: u32,
+}
+
+fn one() -> u32 {
+    1
+}
+
+fn is_one(v: &u32) -> bool {
+    *v == 1
 }
 
 impl CollectArgs {
@@ -41,6 +54,7 @@ impl CollectArgs {
             size: 64,
             seed: 0,
             episodes_per_file: 100,
+            action_hold: 1,
         }
     }
 
@@ -53,6 +67,12 @@ impl CollectArgs {
             (1..=100_000).contains(&self.episodes_per_file),
             "episodes_per_file = {}: expected 1 to 100000",
             self.episodes_per_file
+        );
+        ensure!(
+            (1..=self.steps).contains(&self.action_hold),
+            "action_hold = {}: expected 1 to steps ({})",
+            self.action_hold,
+            self.steps
         );
         Ok(())
     }

@@ -58,9 +58,18 @@ pub fn episode_rng(seed: u64, episode: u32) -> ChaCha8Rng {
     rng
 }
 
-/// Records one episode: random start (positions and velocities), then uniform random actions
-/// held for each control step. Renders only if the simulator has a camera.
-pub fn record(sim: &mut Simulator, seed: u64, id: u32, steps: usize, size: usize) -> anyhow::Result<Episode> {
+/// Records one episode: random start (positions and velocities), then uniform random actions,
+/// each held for `action_hold` control steps (the last block may be shorter). Renders only if
+/// the simulator has a camera.
+pub fn record(
+    sim: &mut Simulator,
+    seed: u64,
+    id: u32,
+    steps: usize,
+    size: usize,
+    action_hold: usize,
+) -> anyhow::Result<Episode> {
+    anyhow::ensure!(action_hold >= 1, "action_hold = 0: expected at least 1 control step");
     let task = sim.task();
     let mut rng = episode_rng(seed, id);
     let (qpos0, qvel0) = task.random_start(&mut rng);
@@ -68,13 +77,15 @@ pub fn record(sim: &mut Simulator, seed: u64, id: u32, steps: usize, size: usize
     let mut ep = empty(task, id, steps, size, sim.nq(), sim.nv());
     let (lo, hi) = task.action_bounds();
     let mut action = vec![0.0; task.action_dim()];
-    for _ in 0..steps {
+    for t in 0..steps {
         if size > 0 {
             sim.render_into(&mut ep.images)?;
         }
         push_state(&mut ep, task, sim);
-        for a in action.iter_mut() {
-            *a = rng.random_range(lo..=hi);
+        if t % action_hold == 0 {
+            for a in action.iter_mut() {
+                *a = rng.random_range(lo..=hi);
+            }
         }
         ep.actions.extend_from_slice(&action);
         sim.step(&action);

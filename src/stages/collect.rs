@@ -108,7 +108,14 @@ pub fn collect(args: &CollectArgs, out: &Path, opts: &CollectOptions) -> Result<
                         let Some(&id) = work.get(next.fetch_add(1, Ordering::Relaxed)) else {
                             break;
                         };
-                        let ep = episode::record(&mut sim, args.seed, id, args.steps as usize, args.size as usize)?;
+                        let ep = episode::record(
+                            &mut sim,
+                            args.seed,
+                            id,
+                            args.steps as usize,
+                            args.size as usize,
+                            args.action_hold as usize,
+                        )?;
                         if tx.send(Ok(ep)).is_err() {
                             break;
                         }
@@ -330,6 +337,8 @@ struct CollectSection {
     size: u32,
     #[serde(default = "default_episodes_per_file")]
     episodes_per_file: u32,
+    #[serde(default = "default_action_hold")]
+    action_hold: u32,
     train: SplitSection,
     test: SplitSection,
 }
@@ -350,6 +359,9 @@ fn default_size() -> u32 {
 fn default_episodes_per_file() -> u32 {
     100
 }
+fn default_action_hold() -> u32 {
+    1
+}
 
 /// The two splits of the pipeline's `[collect]` section.
 pub fn from_pipeline(file: &PipelineFile) -> Result<Vec<Box<dyn Stage>>> {
@@ -366,6 +378,7 @@ pub fn from_pipeline(file: &PipelineFile) -> Result<Vec<Box<dyn Stage>>> {
             size: c.size,
             seed: s.seed,
             episodes_per_file: c.episodes_per_file,
+            action_hold: c.action_hold,
         };
         args.validate().with_context(|| format!("invalid [collect] / [collect.{split}] settings"))?;
         Ok(Box::new(Collect { name, split, args, shard: None }))
