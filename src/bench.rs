@@ -8,7 +8,6 @@ use anyhow::Result;
 
 use crate::data::dataset::CollectArgs;
 use crate::data::dataset::Dataset;
-use crate::data::episode;
 use crate::data::sim::Simulator;
 use crate::stages::collect::{self, CollectOptions};
 
@@ -27,14 +26,7 @@ pub fn collect_bench(args: &CollectArgs, max_workers: usize) -> Result<String> {
     let mut sim = Simulator::with_camera(args.task, &args.camera, args.size as usize)?;
     let t = Instant::now();
     for id in 0..args.episodes {
-        std::hint::black_box(episode::record(
-            &mut sim,
-            args.seed,
-            id,
-            args.steps as usize,
-            args.size as usize,
-            args.action_hold as usize,
-        )?);
+        std::hint::black_box(args.record(&mut sim, id)?);
     }
     let raw = frames as f64 / t.elapsed().as_secs_f64();
     let _ = writeln!(out, "  sim+render only, 1 thread: {raw:>8.0} frames/s");

@@ -77,6 +77,18 @@ impl CollectArgs {
         Ok(())
     }
 
+    /// Records episode `id` of this dataset: its seed, length, frame size and action hold.
+    pub fn record(&self, sim: &mut sim::Simulator, id: u32) -> Result<Episode> {
+        crate::data::episode::record(
+            sim,
+            self.seed,
+            id,
+            self.steps as usize,
+            self.size as usize,
+            self.action_hold as usize,
+        )
+    }
+
     pub fn num_files(&self) -> u32 {
         self.episodes.div_ceil(self.episodes_per_file)
     }

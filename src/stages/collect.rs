@@ -15,7 +15,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use serde::Deserialize;
 
 use crate::data::dataset::{self, CollectArgs, DATASET_JSON, DatasetInfo, MANIFEST, ManifestRow, episode_file_name};
-use crate::data::episode::{self, Episode};
+use crate::data::episode::Episode;
 use crate::data::mcap_file::{self, FileInfo};
 use crate::data::sim::{self, Simulator};
 use crate::data::task::Task;
@@ -108,14 +108,7 @@ pub fn collect(args: &CollectArgs, out: &Path, opts: &CollectOptions) -> Result<
                         let Some(&id) = work.get(next.fetch_add(1, Ordering::Relaxed)) else {
                             break;
                         };
-                        let ep = episode::record(
-                            &mut sim,
-                            args.seed,
-                            id,
-                            args.steps as usize,
-                            args.size as usize,
-                            args.action_hold as usize,
-                        )?;
+                        let ep = args.record(&mut sim, id)?;
                         if tx.send(Ok(ep)).is_err() {
                             break;
                         }
