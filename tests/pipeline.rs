@@ -265,9 +265,13 @@ fn shipped_pipelines_parse() {
         names,
         [
             "ball-in-cup",
+            "ball-in-cup-96-fixed",
             "ball-in-cup-auto",
+            "ball-in-cup-resolution",
             "cartpole-moving",
+            "cartpole-moving-hold",
             "cartpole-static",
+            "cartpole-static-96",
             "pendulum",
             "pendulum-auto",
             "pendulum-ros2",
