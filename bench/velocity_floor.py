@@ -133,11 +133,11 @@ def inside_mask(d, ok, bound):
 def main(source, mse=None, inside=None, states=False):
     if isinstance(source, tuple):
         (train, qpos, qvel), (test, _, _) = dataset_table(source[0]), dataset_table(source[1])
-        encode_dir = f"{source[0]} + {source[1]}"
+        label = f"{source[0]} + {source[1]}"
     else:
-        encode_dir = source
-        train, qpos, qvel = table(f"{encode_dir}/trained_train.parquet")
-        test, _, _ = table(f"{encode_dir}/trained_test.parquet")
+        label = source
+        train, qpos, qvel = table(f"{source}/trained_train.parquet")
+        test, _, _ = table(f"{source}/trained_test.parquet")
     task = "cartpole" if len(qpos) == 2 else "pendulum" if len(qpos) == 1 else "ball_in_cup"
     angles = ANGLES[task]
     what = "true positions"
@@ -148,7 +148,7 @@ def main(source, mse=None, inside=None, states=False):
         noisy_train, noisy_test = blur(train, qpos, angles, mse, 0), blur(test, qpos, angles, mse, 1)
         what = f"positions with noise of normalised MSE {', '.join(map(str, mse))}"
     what = "the encoder's states [s_p; s_v] at t" if states else f"{what} at t and t-1"
-    print(f"{encode_dir} ({task}): normalised test MSE of velocities from {what}")
+    print(f"{label} ({task}): normalised test MSE of velocities from {what}")
     for degree in (1, 2, 3):
         if states:
             (ftr, oktr), (fte, okte) = state_features(train, train, degree), state_features(test, train, degree)
