@@ -267,6 +267,7 @@ fn shipped_pipelines_parse() {
             "ball-in-cup",
             "ball-in-cup-96-fixed",
             "ball-in-cup-auto",
+            "ball-in-cup-ramp-start",
             "ball-in-cup-resolution",
             "cartpole-moving",
             "cartpole-moving-hold",

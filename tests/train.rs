@@ -285,6 +285,8 @@ fn settings_that_cannot_train_are_rejected() {
     // Ball in cup uses controllability (2 action dims) also under auto weights.
     let auto = TrainConfig { state_dim: 1, weights: pve::stages::train::Weights::Auto, ..base.clone() };
     assert!(err(auto, Task::BallInCup).contains("needs state_dim >= 2"));
+    let by_hand = TrainConfig { auto_velocity: pve::stages::train::AutoVelocity::RampStart, ..base.clone() };
+    assert!(err(by_hand, Task::Pendulum).contains("train.auto_velocity applies to weights = \"auto\" only"));
     assert!(TrainConfig { state_dim: 1, ..base }.resolve(Task::Pendulum).validate(Task::Pendulum).is_ok());
 }
 

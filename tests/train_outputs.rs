@@ -217,6 +217,50 @@ fn auto_weights_balance_the_gradient_norms_then_hold() {
     assert!((doubled / val - 2.0).abs() < 1e-5, "validation {val} -> {doubled} with doubled weights");
 }
 
+#[test]
+fn ramp_start_calibrates_the_velocity_priors_at_the_final_alpha_before_the_ramp() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data_dir = dataset(tmp.path(), 12);
+    let cfg = TrainConfig {
+        weights: train::Weights::Auto,
+        auto_velocity: train::AutoVelocity::RampStart,
+        auto_calibration: 1,
+        auto_warmup: 4,
+        log_every: 1,
+        phase2: Convergence { min_steps: 9, max_steps: 9, ..Default::default() },
+        ..tiny_config()
+    };
+    let data = TrainData::load(&data_dir, &cfg).unwrap();
+    let mut t = Trainer::new(cfg.clone(), Task::Pendulum, 16, Device::Cpu).unwrap();
+    let mut rows = Vec::new();
+    t.run(&data, |r| rows.push(r.clone()), |_| Ok(())).unwrap();
+    let g = |r: &train::LogRow, p: Prior| r.grad_norm[p as usize].unwrap();
+    let m = 4.0;
+    // Phase 2's first step trains at alpha 0, where the velocity priors vanish; their norms,
+    // measured at the final alpha, set weights that balance them against variation as at the
+    // end of the ramp, and those weights hold through the ramp and after it.
+    let first = rows.iter().position(|r| r.phase == 2).unwrap();
+    let cal = &rows[first];
+    assert_eq!(cal.alpha, 0.0);
+    assert!(rows[first + 1..].iter().any(|r| r.alpha > 0.0 && r.alpha < cfg.alpha), "a row inside the ramp");
+    assert!(rows[first + 1..].iter().any(|r| r.alpha == cfg.alpha), "a row at the final alpha");
+    for p in [Prior::Inertia, Prior::InertiaAbs, Prior::Conservation] {
+        assert!(rows[..first].iter().all(|r| r.weight[p as usize] == 0.0), "{p:?} unset in phase 1");
+        assert!(cal.value[p as usize].is_none(), "{p:?} has no loss at alpha 0");
+        let w = cal.weight[p as usize];
+        assert!(g(cal, p) > 0.0 && w > 0.0 && w != 1.0, "{p:?}: norm {} weight {w}", g(cal, p));
+        assert!((m * w * g(cal, p) / g(cal, Prior::Variation) - 1.0).abs() < 1e-9, "{p:?}");
+        assert!(rows[first..].iter().all(|r| r.weight[p as usize] == w), "{p:?} held");
+        assert_eq!(t.progress.weights[&p], w);
+    }
+    // Not after the ramp: the weights a later measurement at the final alpha would set differ
+    // (the states moved), so the test above is not the after-ramp rule by another name.
+    let after = TrainConfig { auto_velocity: train::AutoVelocity::AfterRamp, ..cfg };
+    let mut u = Trainer::new(after, Task::Pendulum, 16, Device::Cpu).unwrap();
+    u.run(&data, |_| {}, |_| Ok(())).unwrap();
+    assert_ne!(u.progress.weights[&Prior::Inertia], t.progress.weights[&Prior::Inertia]);
+}
+
 fn train_err(data: &Path, out: &Path, cfg: &TrainConfig, extra: &[&str]) -> String {
     let c = write_config(out.parent().unwrap(), cfg);
     let st = Command::new(BIN)

@@ -32,6 +32,26 @@ impl Weights {
     }
 }
 
+/// auto weights: when the velocity priors (inertia, inertia_abs, conservation, controllability)
+/// get their weights.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AutoVelocity {
+    /// At weight 1 through the alpha ramp, calibrated once alpha is at its final value.
+    #[default]
+    AfterRamp,
+    /// Calibrated at the start of phase 2 on their losses at the final alpha (the scale they
+    /// will train at), then held: during the ramp they pull with the weights they will keep,
+    /// scaled down by the smaller alpha, instead of at weight 1.
+    RampStart,
+}
+
+impl AutoVelocity {
+    fn is_default(&self) -> bool {
+        *self == AutoVelocity::default()
+    }
+}
+
 /// When a phase has converged: the validation loss (the training objective, on held-out
 /// episodes) has not improved by `min_improvement` (relative) over its best for `patience`
 /// evaluations, after at least `min_steps`; a phase never runs more than `max_steps`.
@@ -79,6 +99,10 @@ pub struct TrainConfig {
     pub auto_calibration: usize,
     /// auto weights: phase-1 steps at unit weights before slowness is calibrated.
     pub auto_warmup: usize,
+    /// auto weights: when the velocity priors are calibrated (left out of config.json at its
+    /// default, so configs written before the key existed keep their bytes).
+    #[serde(skip_serializing_if = "AutoVelocity::is_default")]
+    pub auto_velocity: AutoVelocity,
     pub phase1: Convergence,
     pub phase2: Convergence,
     /// Learning-process snapshots: every `snapshot_every` steps (0 = never) the encoder
@@ -108,6 +132,7 @@ impl Default for TrainConfig {
             checkpoint_every: 500,
             auto_calibration: 20,
             auto_warmup: 500,
+            auto_velocity: AutoVelocity::AfterRamp,
             phase1: Convergence { min_steps: 1000, ..Convergence::default() },
             phase2: Convergence::default(),
             snapshot_every: 100,
@@ -143,6 +168,10 @@ impl TrainConfig {
         );
         ensure!(self.validation_batches >= 1, "train.validation_batches must be at least 1");
         ensure!(self.auto_calibration >= 1, "train.auto_calibration must be at least 1");
+        ensure!(
+            self.auto_velocity.is_default() || self.weights == Weights::Auto,
+            "train.auto_velocity applies to weights = \"auto\" only; these weights are set by hand"
+        );
         ensure!(
             self.phase2.max_steps > self.ramp_steps,
             "train.phase2.max_steps ({}) must exceed train.ramp_steps ({}) so alpha reaches its final value",

@@ -21,7 +21,7 @@ pub mod trainer;
 
 use crate::pipeline::data_stages::DataStages;
 pub use batches::{Batch, TrainData, sample_batch};
-pub use config::{Convergence, TrainConfig, Weights};
+pub use config::{AutoVelocity, Convergence, TrainConfig, Weights};
 pub use outputs::{CHECKPOINT, CONFIG, LOG, MODEL, SNAPSHOTS, TrainRecord, checkpoint_matches, read_log};
 use outputs::{write_log, write_snapshots};
 pub use trainer::{LogRow, Progress, Snapshot, Trainer, losses, weighted_sum};

@@ -10,7 +10,7 @@ use candle_core::{DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
 
 use super::batches::{Batch, TRAIN_STREAM, TrainData, VALIDATION_STREAM, sample_batch};
-use super::config::{TrainConfig, Weights};
+use super::config::{AutoVelocity, TrainConfig, Weights};
 use super::outputs::snapshot_frames;
 use crate::data::episode::Episode;
 use crate::data::task::TaskInfo;
@@ -81,7 +81,8 @@ pub struct LogRow {
     pub total: f64,
     pub val_total: Option<f64>,
     /// Per prior (in `Prior::ALL` order): loss value, weight and gradient norm; None while
-    /// inactive.
+    /// inactive. While `auto_velocity = "ramp_start"` calibrates them, the velocity priors'
+    /// gradient norms are those at the final alpha.
     pub value: Vec<Option<f64>>,
     pub weight: Vec<f64>,
     pub grad_norm: Vec<Option<f64>>,
@@ -179,14 +180,15 @@ impl Trainer {
     /// constant, so slowness has almost no gradient and got weights of ~300 that collapsed the
     /// states), and weights that keep adapting have no fixed point (balancing magnitudes alone
     /// lets the state scale drift). So every prior starts at weight 1 and is calibrated once
-    /// the states have formed: after `auto_warmup` steps of phase 1 for slowness, after the
-    /// alpha ramp for the velocity priors.
+    /// the states have formed: after `auto_warmup` steps of phase 1 for slowness; for the
+    /// velocity priors after the alpha ramp, or with `auto_velocity = "ramp_start"` at the
+    /// ramp's start from their gradient norms at the final alpha (`norms` then holds those).
     fn auto_weights(&mut self, norms: &BTreeMap<Prior, f64>) {
         let Some(&variation) = norms.get(&Prior::Variation) else { return };
         let m = self.cfg.active(self.task.builtin).iter().filter(|p| **p != Prior::Variation).count().max(1);
         let reference = variation / m as f64;
         let warming = self.progress.phase == 1 && self.progress.step < self.cfg.auto_warmup as u64;
-        let ramping = self.alpha() < self.cfg.alpha;
+        let ramping = self.alpha() < self.cfg.alpha && self.cfg.auto_velocity == AutoVelocity::AfterRamp;
         for (&p, &g) in norms {
             if p == Prior::Variation || g <= 0.0 || !g.is_finite() {
                 continue;
@@ -209,13 +211,26 @@ impl Trainer {
     /// Whether auto weights still need gradient-norm measurements at this step.
     fn calibrating(&self, losses: &[(Prior, Tensor)]) -> bool {
         let warming = self.progress.phase == 1 && self.progress.step < self.cfg.auto_warmup as u64;
+        let ramping = self.alpha() < self.cfg.alpha && self.cfg.auto_velocity == AutoVelocity::AfterRamp;
+        self.calibrating_at_ramp_start()
+            || self.cfg.weights == Weights::Auto
+                && losses.iter().any(|(p, _)| {
+                    let waiting = warming || (p.needs_velocity() && ramping);
+                    let unset = !self.progress.weights.contains_key(p);
+                    *p != Prior::Variation
+                        && (unset || !waiting)
+                        && self.progress.calibration.get(p).is_none_or(|c| c.1 < self.cfg.auto_calibration)
+                })
+    }
+
+    /// With `auto_velocity = "ramp_start"`: phase 2 has begun and a velocity prior is not yet
+    /// calibrated (it is measured at the final alpha, also while the ramp's alpha is still 0).
+    fn calibrating_at_ramp_start(&self) -> bool {
         self.cfg.weights == Weights::Auto
-            && losses.iter().any(|(p, _)| {
-                let waiting = warming || (p.needs_velocity() && self.alpha() < self.cfg.alpha);
-                let unset = !self.progress.weights.contains_key(p);
-                *p != Prior::Variation
-                    && (unset || !waiting)
-                    && self.progress.calibration.get(p).is_none_or(|c| c.1 < self.cfg.auto_calibration)
+            && self.cfg.auto_velocity == AutoVelocity::RampStart
+            && self.progress.phase == 2
+            && self.cfg.active(self.task.builtin).iter().any(|p| {
+                p.needs_velocity() && self.progress.calibration.get(p).is_none_or(|c| c.1 < self.cfg.auto_calibration)
             })
     }
 
@@ -249,6 +264,13 @@ impl Trainer {
                 let g = l.backward()?;
                 norms.insert(*p, grad_norm(&self.enc, &g)?);
                 per_prior.push((*p, g));
+            }
+            if self.calibrating_at_ramp_start() {
+                // Their norms at the alpha they will train at, which the weights are for.
+                let velocity: Vec<Prior> = active.iter().copied().filter(|p| p.needs_velocity()).collect();
+                for (p, l) in losses(&self.enc, batch, self.cfg.alpha, &velocity)? {
+                    norms.insert(p, grad_norm(&self.enc, &l.backward()?)?);
+                }
             }
             if auto {
                 self.auto_weights(&norms);
