@@ -560,6 +560,14 @@ fn the_report_aggregates_every_variant_over_seeds() {
     };
     assert_eq!(n_of("trained", "gtc_mean", "all"), 2);
     assert_eq!(n_of("true_state", "test_mse", "sin_theta"), 2);
+    // Each training counts once, also where two trainings took as many steps (equal values).
+    let steps = |t: usize| {
+        let log = pve::stages::train::read_log(&e.dir().join(format!("train@train.seed={t}/log.parquet"))).unwrap();
+        log.last().unwrap()["step"].unwrap()
+    };
+    assert_eq!(steps(0), steps(1), "the smoke trainings run to their step limit");
+    assert_eq!(n_of("trained", "train_steps", "all"), 2);
+    assert_eq!(n_of("trained", "train_seconds", "all"), 2);
 
     // hidden 16 against 32, paired on the four seed pairs (trainings are shared: no pair).
     let pairs = read(e.dir().join("report/pairs.parquet"));

@@ -246,12 +246,16 @@ fn stage_file(stage: &str) -> &'static str {
 ///
 /// A figure that does not depend on the seed that varies counts once: GTC and KNN-MSE repeat
 /// for every probe seed of a training, the true-state probe and NFQ's true-state trials for
-/// every training. Equal values of one setting, metric, target and trial are those repeats.
+/// every training. Equal values of one setting, metric, target and trial are those repeats,
+/// except a training's own figures: [`sources`] gathers each training once per setting, and
+/// two trainings of equal length are two runs.
 fn aggregate(long: LazyFrame) -> Result<DataFrame> {
     let keys = ["setting", "task", "camera", "encoder", "metric", "target"].map(col);
     let distinct: Vec<Expr> =
-        ["setting", "task", "camera", "encoder", "metric", "target", "trial", "value"].map(col).to_vec();
+        ["setting", "task", "camera", "encoder", "metric", "target", "trial", "value", "training"].map(col).to_vec();
+    let training = col("metric").eq(lit("train_steps")).or(col("metric").eq(lit("train_seconds")));
     Ok(long
+        .with_column(when(training).then(col("run")).otherwise(lit(NULL).cast(DataType::String)).alias("training"))
         .unique_stable_generic(Some(distinct), UniqueKeepStrategy::First)
         .group_by_stable(keys)
         .agg([
