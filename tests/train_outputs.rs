@@ -165,23 +165,37 @@ fn record(t: &Trainer) -> train::TrainRecord {
     }
 }
 
-#[test]
-fn auto_weights_balance_the_gradient_norms_then_hold() {
-    let tmp = tempfile::tempdir().unwrap();
-    let data_dir = dataset(tmp.path(), 12);
+/// A tiny pendulum training under auto weights, logged every step: its config, the trainer
+/// after the run, the data and the log rows.
+fn auto_weight_run(
+    data_dir: &Path,
+    auto_velocity: train::AutoVelocity,
+) -> (TrainConfig, Trainer, TrainData, Vec<train::LogRow>) {
     let cfg = TrainConfig {
         weights: train::Weights::Auto,
+        auto_velocity,
         auto_calibration: 1,
         auto_warmup: 4,
         log_every: 1,
         phase2: Convergence { min_steps: 9, max_steps: 9, ..Default::default() },
         ..tiny_config()
     };
-    let data = TrainData::load(&data_dir, &cfg).unwrap();
+    let data = TrainData::load(data_dir, &cfg).unwrap();
     let mut t = Trainer::new(cfg.clone(), Task::Pendulum, 16, Device::Cpu).unwrap();
     let mut rows = Vec::new();
     t.run(&data, |r| rows.push(r.clone()), |_| Ok(())).unwrap();
-    let g = |r: &train::LogRow, p: Prior| r.grad_norm[p as usize].unwrap();
+    (cfg, t, data, rows)
+}
+
+/// A logged row's gradient norm of prior `p`.
+fn g(r: &train::LogRow, p: Prior) -> f64 {
+    r.grad_norm[p as usize].unwrap()
+}
+
+#[test]
+fn auto_weights_balance_the_gradient_norms_then_hold() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (cfg, mut t, data, rows) = auto_weight_run(&dataset(tmp.path(), 12), train::AutoVelocity::AfterRamp);
     // Unit weights through the warm-up; one measurement then sets the weight that makes the
     // prior's weighted gradient norm 1/m of the variation prior's (m = 4 pulling priors on
     // the pendulum: slowness, inertia, inertia_abs, conservation), and it is held.
@@ -221,20 +235,7 @@ fn auto_weights_balance_the_gradient_norms_then_hold() {
 fn ramp_start_calibrates_the_velocity_priors_at_the_final_alpha_before_the_ramp() {
     let tmp = tempfile::tempdir().unwrap();
     let data_dir = dataset(tmp.path(), 12);
-    let cfg = TrainConfig {
-        weights: train::Weights::Auto,
-        auto_velocity: train::AutoVelocity::RampStart,
-        auto_calibration: 1,
-        auto_warmup: 4,
-        log_every: 1,
-        phase2: Convergence { min_steps: 9, max_steps: 9, ..Default::default() },
-        ..tiny_config()
-    };
-    let data = TrainData::load(&data_dir, &cfg).unwrap();
-    let mut t = Trainer::new(cfg.clone(), Task::Pendulum, 16, Device::Cpu).unwrap();
-    let mut rows = Vec::new();
-    t.run(&data, |r| rows.push(r.clone()), |_| Ok(())).unwrap();
-    let g = |r: &train::LogRow, p: Prior| r.grad_norm[p as usize].unwrap();
+    let (cfg, t, _, rows) = auto_weight_run(&data_dir, train::AutoVelocity::RampStart);
     let m = 4.0;
     // Phase 2's first step trains at alpha 0, where the velocity priors vanish; their norms,
     // measured at the final alpha, set weights that balance them against variation as at the
@@ -255,10 +256,8 @@ fn ramp_start_calibrates_the_velocity_priors_at_the_final_alpha_before_the_ramp(
     }
     // Not after the ramp: the weights a later measurement at the final alpha would set differ
     // (the states moved), so the test above is not the after-ramp rule by another name.
-    let after = TrainConfig { auto_velocity: train::AutoVelocity::AfterRamp, ..cfg };
-    let mut u = Trainer::new(after, Task::Pendulum, 16, Device::Cpu).unwrap();
-    u.run(&data, |_| {}, |_| Ok(())).unwrap();
-    assert_ne!(u.progress.weights[&Prior::Inertia], t.progress.weights[&Prior::Inertia]);
+    let (_, after, _, _) = auto_weight_run(&data_dir, train::AutoVelocity::AfterRamp);
+    assert_ne!(after.progress.weights[&Prior::Inertia], t.progress.weights[&Prior::Inertia]);
 }
 
 fn train_err(data: &Path, out: &Path, cfg: &TrainConfig, extra: &[&str]) -> String {
