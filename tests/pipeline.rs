@@ -272,6 +272,7 @@ fn shipped_pipelines_parse() {
             "cartpole-moving",
             "cartpole-moving-hold",
             "cartpole-static",
+            "cartpole-static-128",
             "cartpole-static-96",
             "pendulum",
             "pendulum-auto",
