@@ -276,6 +276,7 @@ fn shipped_pipelines_parse() {
             "cartpole-static-96",
             "pendulum",
             "pendulum-auto",
+            "pendulum-ramp-start",
             "pendulum-ros2",
             "pendulum-seeds",
             "quick",
