@@ -4,6 +4,11 @@
 //!
 //!     PVE_UPDATE_ARTIFACTS=1 cargo test --release --test artifacts
 //!
+//! The bytes depend on the CPU: the dense and convolution kernels (and candle's matrix
+//! products) take an AVX-512 path where the CPU has it, which sums in another order than the
+//! other path. Each path has its own list, `tests/smoke-artifacts.sha256` (AVX-512) and
+//! `tests/smoke-artifacts-no-avx512.sha256`; the test reads the one for the CPU it runs on.
+//!
 //! Left out: the files that carry wall times (train/log.parquet, nfq/curves.parquet,
 //! nfq/summary.md) and viz/recording.rrd, whose rerun row and chunk ids are time-based.
 
@@ -51,16 +56,26 @@ fn smoke_artifacts_do_not_depend_on_how_polars_chunks_a_scan() {
     assert_eq!(default, chunked);
 }
 
+/// The recorded list for this CPU's kernel path.
+fn recorded_list() -> &'static str {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        return "tests/smoke-artifacts.sha256";
+    }
+    "tests/smoke-artifacts-no-avx512.sha256"
+}
+
 #[test]
 fn smoke_pipeline_artifacts_are_the_recorded_bytes() {
     let manifest = Path::new(env!("CARGO_MANIFEST_DIR"));
     let text = smoke_artifacts(&[]);
-    let recorded_path = manifest.join("tests/smoke-artifacts.sha256");
+    let recorded_path = manifest.join(recorded_list());
     if std::env::var_os("PVE_UPDATE_ARTIFACTS").is_some() {
         std::fs::write(&recorded_path, &text).unwrap();
         return;
     }
-    let recorded = std::fs::read_to_string(&recorded_path).unwrap();
+    let recorded = std::fs::read_to_string(&recorded_path)
+        .unwrap_or_else(|e| panic!("{}: {e} (record it with PVE_UPDATE_ARTIFACTS=1)", recorded_path.display()));
     let differ: Vec<&str> = recorded
         .lines()
         .filter(|l| !text.lines().any(|n| n == *l))
@@ -68,7 +83,8 @@ fn smoke_pipeline_artifacts_are_the_recorded_bytes() {
         .collect();
     assert!(
         differ.is_empty(),
-        "smoke artifacts differ from tests/smoke-artifacts.sha256 (recorded and new lines):\n{}",
+        "smoke artifacts differ from {} (recorded and new lines):\n{}",
+        recorded_list(),
         differ.join("\n")
     );
 }
