@@ -4,7 +4,8 @@ Fits least-squares polynomials (degree 1-3) of the true positions at t and t-1 (
 cos/sin of angles) to the true velocities on an encode stage's training table and reports
 the normalised test MSE, the unit of the paper's Table 1. A velocity state built from two
 frames cannot beat this floor by much: what happened within the last control step (the
-random action's push) is not in the positions.
+random action's push) is not in the positions. `probe.two_frames = true` measures the same
+floor with the probe's own regressor (README, "The velocity floors").
 
 With --position-mse the positions are first blurred by independent Gaussian noise per frame
 as large as a probe's position errors (normalised MSE, one per qpos, as Table 1 reports

@@ -492,7 +492,7 @@ fn the_report_pools_nfq_trials_over_runs() {
 fn the_report_aggregates_every_variant_over_seeds() {
     use polars::prelude::*;
     let sweep = "\n[sweep]\n\"train.seed\" = [0, 1]\n\"probe.seed\" = [0, 1]\n\"probe.hidden\" = [32, 16]\n\n[report]\nstages = [\"train\", \"probe\"]\n";
-    let e = Exp::new(&(smoke_text() + sweep));
+    let e = Exp::new(&(smoke_text().replace("[probe]\n", "[probe]\ntwo_frames = true\n") + sweep));
     // Before the runs exist the report names what it is missing.
     let out = Command::new(BIN).arg("report").arg(&e.file).arg("--root").arg(&e.root).output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
@@ -562,6 +562,7 @@ fn the_report_aggregates_every_variant_over_seeds() {
     };
     assert_eq!(n_of("trained", "gtc_mean", "all"), 2);
     assert_eq!(n_of("true_state", "test_mse", "sin_theta"), 2);
+    assert_eq!(n_of("two_frames", "test_mse", "theta_dot"), 2);
     // Each training counts once, also where two trainings took as many steps (equal values).
     let steps = |t: usize| {
         let log = pve::stages::train::read_log(&e.dir().join(format!("train@train.seed={t}/log.parquet"))).unwrap();
@@ -595,6 +596,18 @@ fn the_report_aggregates_every_variant_over_seeds() {
     let of_means = a.iter().sum::<f64>() / b.iter().sum::<f64>();
     assert!((pair_value("ratio_of_means") - of_means).abs() < 1e-9, "{pair}");
     let md = std::fs::read_to_string(e.dir().join("report/report.md")).unwrap();
+    // Each setting's table per encoder ends with the trained encoder's error over the floor's.
+    let floor = row_of("two_frames", "test_mse", "theta_dot");
+    let floor = floor.column("mean").unwrap().f64().unwrap().get(0).unwrap();
+    let trained = row_of("trained", "test_mse", "theta_dot");
+    let trained = trained.column("mean").unwrap().f64().unwrap().get(0).unwrap();
+    let table = md
+        .split("### pendulum (front), probe.hidden=16: test MSE per encoder")
+        .nth(1)
+        .unwrap_or_else(|| panic!("{md}"));
+    let line = table.lines().find(|l| l.starts_with("| theta_dot |")).unwrap();
+    assert!(line.ends_with(&format!(" {:.2} |", trained / floor)), "{line}");
+    assert!(table.contains("| two true frames | paper | trained / two frames |"), "{table}");
     assert!(
         md.contains("| sin_theta |") && md.contains("## Training") && md.contains("probe.hidden: 16 vs 32"),
         "{md}"

@@ -258,3 +258,54 @@ fn knn_mse_through_the_kd_tree_equals_brute_force() {
     let err = probe::knn_mse(&vec![0.0; 33 * 4], 33, &[0.0; 4], 1, 1).unwrap_err().to_string();
     assert!(err.contains("33 dimensions"), "{err}");
 }
+
+#[test]
+fn two_true_frames_know_the_velocity_that_one_frame_does_not() {
+    use polars::prelude::*;
+    let tmp = tempfile::tempdir().unwrap();
+    let args = CollectArgs { episodes: 80, steps: 20, size: 16, seed: 4, ..CollectArgs::new(Task::Pendulum) };
+    let data = tmp.path().join("d");
+    collect::collect(&args, &data, &CollectOptions { workers: 1, shard: None, progress: false }).unwrap();
+    let episodes = pve::data::dataset::Dataset::open(&data).unwrap().read_all().unwrap();
+    let enc = Encoder::new(EncoderShape { image_size: 16, state_dim: 2 }, 1, DType::F32, &Device::Cpu).unwrap();
+    let e = encode::encode_episodes(&enc, 10.0, Task::Pendulum, &episodes).unwrap();
+    let path = tmp.path().join("t.parquet");
+    encode::write(&path, &e, &[]).unwrap();
+
+    // The rows and order of the encoder's split; the states are the positions at t, then their
+    // change since t-1.
+    let targets: Vec<String> = Task::Pendulum.target_names().iter().map(|s| s.to_string()).collect();
+    let split = probe::Split::two_frames(&path, &targets, Task::Pendulum.position_targets()).unwrap();
+    let encoded = probe::Split::read(&path, &targets).unwrap();
+    assert_eq!(split.states.get_column_names(), ["cos_theta", "sin_theta", "cos_theta_change", "sin_theta_change"]);
+    assert_eq!(split.targets, encoded.targets);
+    let rows: Vec<usize> = (0..e.len()).filter(|&i| e.step[i] > 0).collect();
+    let sin = e.column("sin_theta").unwrap();
+    let change: Vec<f64> = rows.iter().map(|&i| sin[i] - sin[i - 1]).collect();
+    assert_eq!(pve::io::frame::floats(&split.states, "sin_theta_change").unwrap(), change);
+
+    // Learning: the first 60 episodes train, the last 20 test. Two frames give theta-dot (the
+    // random start velocities are independent of the angle); the frame at t alone does not.
+    let cut = split.targets.height() * 60 / 80;
+    let part = |s: &probe::Split, cols: &[&str], rows: std::ops::Range<usize>| probe::Split {
+        states: s.states.select(cols.iter().copied()).unwrap().slice(rows.start as i64, rows.len()),
+        targets: s.targets.slice(rows.start as i64, rows.len()),
+    };
+    let n = split.targets.height();
+    let probe_of = |cols: &[&str]| {
+        let r =
+            probe::probe_states(&quick_cfg(), "x", &part(&split, cols, 0..cut), &part(&split, cols, cut..n)).unwrap();
+        r.mse[2]
+    };
+    let two = probe_of(&["cos_theta", "sin_theta", "cos_theta_change", "sin_theta_change"]);
+    let one = probe_of(&["cos_theta", "sin_theta"]);
+    assert!(two < 0.05 && one > 0.5, "theta-dot test MSE from two frames {two}, from one {one}");
+
+    // A table whose episode skips a step: an error naming the file.
+    let table = pve::io::frame::scan(&path).unwrap().collect().unwrap();
+    let gap = tmp.path().join("gap.parquet");
+    let kept = table.lazy().filter(col("episode").neq(lit(3u32)).or(col("step").neq(lit(7u32)))).collect().unwrap();
+    pve::io::frame::write(&gap, &kept, &[]).unwrap();
+    let err = format!("{:#}", probe::Split::two_frames(&gap, &targets, 2).unwrap_err());
+    assert!(err.contains("gap.parquet") && err.contains("not consecutive steps"), "{err}");
+}

@@ -95,6 +95,15 @@ impl Task {
         }
     }
 
+    /// How many of `target_names` (the leading ones) are positions; the rest are velocities.
+    pub fn position_targets(self) -> usize {
+        match self {
+            Task::Pendulum => 2,
+            Task::Cartpole => 3,
+            Task::BallInCup => 4,
+        }
+    }
+
     /// Probe targets from the true state. Angles are 0 when the pole points up.
     pub fn targets(self, qpos: &[f64], qvel: &[f64]) -> Vec<f64> {
         match self {

@@ -2,6 +2,15 @@
 //! "Regression to True Positions and Velocities", Table 1), plus the two metrics state-
 //! representation toolkits report: ground-truth correlation (GTC) and KNN-MSE.
 //!
+//! Beside the trained and untrained encoders it probes references made of true states: the
+//! true state itself (near zero: the regressor's own error) and, with `two_frames` on a
+//! built-in task, a PVE state of true positions ("two_frames"): the positions at t and their
+//! change since t-1, as a PVE's velocity is its positions' change. A velocity state is made
+//! of two frames, so the same regressor on two true frames measures the floor any such state
+//! meets: what the last control step's random action did between the frames is in neither.
+//! (Given the positions at t and t-1 as they are, the regressor does worse: it must learn
+//! the difference, of angles through their cos and sin, itself.)
+//!
 //! The regressor is the paper's: fully connected, 3 hidden layers of 256 ReLU units, Adam,
 //! MSE on targets normalised with training-split statistics, trained on the training split
 //! and tested on the separately collected test split. The paper trains "for 200 steps": by
@@ -43,6 +52,14 @@ pub struct ProbeConfig {
     pub learning_rate: f64,
     /// k of KNN-MSE.
     pub knn_k: usize,
+    /// Also probe the two-frame floor (built-in tasks): one more regressor, on true positions,
+    /// so off unless asked for.
+    #[serde(skip_serializing_if = "is_false")]
+    pub two_frames: bool,
+}
+
+fn is_false(b: &bool) -> bool {
+    !b
 }
 
 fn is_zero(n: &usize) -> bool {
@@ -70,6 +87,7 @@ impl Default for ProbeConfig {
             batch_size: 256,
             learning_rate: 1e-3,
             knn_k: 5,
+            two_frames: false,
         }
     }
 }
@@ -260,6 +278,31 @@ impl Split {
         Ok(Split { states: df.select(states)?, targets: df.select(targets.iter().map(String::as_str))? })
     }
 
+    /// The two-frame floor's rows: the same rows as [`Split::read`], the representation the
+    /// true positions (the task's first `positions` targets) at t and their change since t-1.
+    pub fn two_frames(path: &Path, targets: &[String], positions: usize) -> Result<Split> {
+        let positions = &targets[..positions];
+        let previous = |c: &str| col(c).shift(lit(1)).over([col("episode")]);
+        let mut before = vec![previous("step")?.alias("step_previous")];
+        for t in positions {
+            before.push((col(t.as_str()) - previous(t)?).alias(format!("{t}_change")));
+        }
+        let df = crate::io::frame::scan(path)?
+            .with_columns(before)
+            .filter(col("step").gt(lit(0u32)))
+            .collect()
+            .map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))?;
+        let (step, before) = (crate::io::frame::floats(&df, "step")?, crate::io::frame::floats(&df, "step_previous")?);
+        ensure!(
+            step.iter().zip(&before).all(|(s, b)| *b == s - 1.0),
+            "{}: an episode's rows are not consecutive steps (the two-frame floor needs frame t-1 before t)",
+            path.display()
+        );
+        let states: Vec<String> =
+            positions.iter().cloned().chain(positions.iter().map(|t| format!("{t}_change"))).collect();
+        Ok(Split { states: df.select(states)?, targets: df.select(targets.iter().map(String::as_str))? })
+    }
+
     /// A split from row-major matrices: n x `ds` states and n x `dy` targets.
     pub fn from_row_major(states: &[f64], ds: usize, targets: &[f64], dy: usize) -> Result<Split> {
         let names = |x: &str, d: usize| (0..d).map(|i| format!("{x}_{i}")).collect::<Vec<_>>();
@@ -376,6 +419,12 @@ pub fn probe(encode_dir: &Path, out: &Path, cfg: &ProbeConfig) -> Result<ProbeRe
     let truth = |s: &Split| Split { states: s.targets.clone(), targets: s.targets.clone() };
     let (tr, te) = (truth(tr), truth(te));
     inputs.push(("true_state".into(), tr, te));
+    if let (true, Some(builtin)) = (cfg.two_frames, task.builtin) {
+        let split = |s: &str| {
+            Split::two_frames(&encode_dir.join(format!("trained_{s}.parquet")), &targets, builtin.position_targets())
+        };
+        inputs.push(("two_frames".into(), split("train")?, split("test")?));
+    }
     // Each regressor runs on one thread of its own (results do not depend on scheduling).
     let results: Vec<ProbeResult> = std::thread::scope(|scope| {
         let handles: Vec<_> =
@@ -430,23 +479,33 @@ fn metrics_table(
 fn report(task: &TaskInfo, camera: &str, targets: &[String], results: &[ProbeResult], cfg: &ProbeConfig) -> String {
     let by: BTreeMap<&str, &ProbeResult> = results.iter().map(|r| (r.encoder.as_str(), r)).collect();
     let mut s = String::new();
+    let floor = by.get("two_frames");
     let _ = writeln!(s, "# Probe: {task} ({camera})\n");
     let _ = writeln!(
         s,
-        "Test MSE of an MLP ({} x {} ReLU, Adam, {}, batch {}) from the state [s_p; s_v] to each normalised target, trained on the training split, tested on the test split; GTC = max |Pearson r| with any state dimension.\n",
+        "Test MSE of an MLP ({} x {} ReLU, Adam, {}, batch {}) from the state [s_p; s_v] to each normalised target, trained on the training split, tested on the test split; GTC = max |Pearson r| with any state dimension.{}\n",
         cfg.layers,
         cfg.hidden,
         if cfg.steps == 0 { format!("{} epochs", cfg.epochs) } else { format!("{} steps", cfg.steps) },
-        cfg.batch_size
+        cfg.batch_size,
+        if floor.is_some() {
+            " Two true frames: the same regressor on the true positions at t and their change since t-1 (a PVE state of true positions), the floor of a velocity state made of two frames."
+        } else {
+            ""
+        }
     );
-    let _ =
-        writeln!(s, "| target | trained MSE | random MSE | true-state MSE | paper MSE | trained GTC | random GTC |");
-    let _ = writeln!(s, "| --- | --- | --- | --- | --- | --- | --- |");
+    let (floor_head, floor_rule) = if floor.is_some() { (" two true frames MSE |", " --- |") } else { ("", "") };
+    let _ = writeln!(
+        s,
+        "| target | trained MSE | random MSE | true-state MSE |{floor_head} paper MSE | trained GTC | random GTC |"
+    );
+    let _ = writeln!(s, "| --- | --- | --- | --- |{floor_rule} --- | --- | --- |");
     for (j, t) in targets.iter().enumerate() {
         let paper = task.builtin.and_then(|b| paper_mse(b, camera, t)).map_or("—".to_string(), |v| format!("{v:.4}"));
+        let floor = floor.map_or(String::new(), |r| format!(" {:.4} |", r.mse[j]));
         let _ = writeln!(
             s,
-            "| {t} | {:.4} | {:.4} | {:.4} | {paper} | {:.3} | {:.3} |",
+            "| {t} | {:.4} | {:.4} | {:.4} |{floor} {paper} | {:.3} | {:.3} |",
             by["trained"].mse[j],
             by["random"].mse[j],
             by["true_state"].mse[j],

@@ -501,22 +501,33 @@ fn distinct(values: &[String]) -> Vec<&str> {
 }
 
 /// One setting's Table 1 with every encoder beside the trained one (Table 1's layout with
-/// the paper's baselines).
+/// the paper's baselines), and the trained encoder's error over the two-frame floor's.
 fn every_encoder(s: &mut String, r: &Rows, setting: &str, task: &str, camera: &str, targets: &[String]) {
-    let encoders = [("trained", "trained"), ("random", "untrained"), ("true_state", "true state")];
+    let encoders = [
+        ("trained", "trained"),
+        ("random", "untrained"),
+        ("true_state", "true state"),
+        ("two_frames", "two true frames"),
+    ];
     let _ = writeln!(s, "### {task} ({camera}), {setting}: test MSE per encoder\n");
     let head: String = encoders.iter().map(|(_, label)| format!(" {label} |")).collect();
-    let _ = writeln!(s, "| target |{head} paper |\n| --- |{} --- |", " --- |".repeat(encoders.len()));
+    let _ = writeln!(
+        s,
+        "| target |{head} paper | trained / two frames |\n| --- |{} --- | --- |",
+        " --- |".repeat(encoders.len())
+    );
     for t in targets {
+        let find = |enc: &str| r.find_task((task, camera), setting, enc, "test_mse", t);
         let cells: String = encoders
             .iter()
-            .map(|(enc, _)| {
-                r.find_task((task, camera), setting, enc, "test_mse", t)
-                    .map_or(" — |".to_string(), |i| format!(" {} |", r.cell(i)))
-            })
+            .map(|(enc, _)| find(enc).map_or(" — |".to_string(), |i| format!(" {} |", r.cell(i))))
             .collect();
-        let paper = r.find_task((task, camera), setting, "trained", "test_mse", t).map_or(f64::NAN, |i| r.paper[i]);
-        let _ = writeln!(s, "| {t} |{cells} {} |", sig(paper));
+        let paper = find("trained").map_or(f64::NAN, |i| r.paper[i]);
+        let over_floor = match (find("trained"), find("two_frames")) {
+            (Some(i), Some(j)) => format!("{:.2}", r.mean[i] / r.mean[j]),
+            _ => "—".to_string(),
+        };
+        let _ = writeln!(s, "| {t} |{cells} {} | {over_floor} |", sig(paper));
     }
     s.push('\n');
 }
