@@ -2,7 +2,10 @@
 //! equal hand-computed values; the encode table has one row per frame with its columns.
 
 use candle_core::{DType, Device};
+use std::path::{Path, PathBuf};
+
 use pve::data::dataset::CollectArgs;
+use pve::data::episode::Episode;
 use pve::data::task::Task;
 use pve::model::encoder::{Encoder, EncoderShape};
 use pve::stages::collect::{self, CollectOptions};
@@ -72,17 +75,25 @@ fn gtc_and_knn_mse_match_hand_computed_values() {
     assert!((probe::knn_mse(&s, 2, &y, 1, 2).unwrap() - want).abs() < 1e-12);
 }
 
+/// A collect of `args` encoded by an untrained encoder of `state_dim` states and written to
+/// `dir/t.parquet`: the episodes, the encoded table and its path.
+fn encoded(dir: &Path, args: &CollectArgs, state_dim: usize) -> (Vec<Episode>, encode::Encoded, PathBuf) {
+    let data = dir.join("d");
+    collect::collect(args, &data, &CollectOptions { workers: 1, shard: None, progress: false }).unwrap();
+    let episodes = pve::data::dataset::Dataset::open(&data).unwrap().read_all().unwrap();
+    let shape = EncoderShape { image_size: args.size as usize, state_dim };
+    let enc = Encoder::new(shape, 1, DType::F32, &Device::Cpu).unwrap();
+    let e = encode::encode_episodes(&enc, 10.0, args.task, &episodes).unwrap();
+    let path = dir.join("t.parquet");
+    encode::write(&path, &e, &[]).unwrap();
+    (episodes, e, path)
+}
+
 #[test]
 fn encode_writes_one_row_per_frame_with_the_documented_columns() {
     let tmp = tempfile::tempdir().unwrap();
     let args = CollectArgs { episodes: 3, steps: 6, size: 16, seed: 2, ..CollectArgs::new(Task::Cartpole) };
-    let data = tmp.path().join("d");
-    collect::collect(&args, &data, &CollectOptions { workers: 1, shard: None, progress: false }).unwrap();
-    let episodes = pve::data::dataset::Dataset::open(&data).unwrap().read_all().unwrap();
-    let enc = Encoder::new(EncoderShape { image_size: 16, state_dim: 4 }, 1, DType::F32, &Device::Cpu).unwrap();
-    let e = encode::encode_episodes(&enc, 10.0, Task::Cartpole, &episodes).unwrap();
-    let path = tmp.path().join("t.parquet");
-    encode::write(&path, &e, &[]).unwrap();
+    let (episodes, e, path) = encoded(tmp.path(), &args, 4);
     let back = encode::read(&path).unwrap();
     assert_eq!(back.len(), 18, "one row per frame");
     assert_eq!(back.k, 4);
@@ -118,13 +129,7 @@ fn encode_tables_are_read_by_column_name() {
     use polars::prelude::*;
     let tmp = tempfile::tempdir().unwrap();
     let args = CollectArgs { episodes: 2, steps: 5, size: 16, seed: 3, ..CollectArgs::new(Task::Pendulum) };
-    let data = tmp.path().join("d");
-    collect::collect(&args, &data, &CollectOptions { workers: 1, shard: None, progress: false }).unwrap();
-    let episodes = pve::data::dataset::Dataset::open(&data).unwrap().read_all().unwrap();
-    let enc = Encoder::new(EncoderShape { image_size: 16, state_dim: 2 }, 1, DType::F32, &Device::Cpu).unwrap();
-    let e = encode::encode_episodes(&enc, 10.0, Task::Pendulum, &episodes).unwrap();
-    let path = tmp.path().join("t.parquet");
-    encode::write(&path, &e, &[]).unwrap();
+    let (_, e, path) = encoded(tmp.path(), &args, 2);
     let table = pve::io::frame::scan(&path).unwrap().collect().unwrap();
     // Another writer's column order: the same table.
     let shuffled = tmp.path().join("shuffled.parquet");
@@ -264,13 +269,7 @@ fn two_true_frames_know_the_velocity_that_one_frame_does_not() {
     use polars::prelude::*;
     let tmp = tempfile::tempdir().unwrap();
     let args = CollectArgs { episodes: 80, steps: 20, size: 16, seed: 4, ..CollectArgs::new(Task::Pendulum) };
-    let data = tmp.path().join("d");
-    collect::collect(&args, &data, &CollectOptions { workers: 1, shard: None, progress: false }).unwrap();
-    let episodes = pve::data::dataset::Dataset::open(&data).unwrap().read_all().unwrap();
-    let enc = Encoder::new(EncoderShape { image_size: 16, state_dim: 2 }, 1, DType::F32, &Device::Cpu).unwrap();
-    let e = encode::encode_episodes(&enc, 10.0, Task::Pendulum, &episodes).unwrap();
-    let path = tmp.path().join("t.parquet");
-    encode::write(&path, &e, &[]).unwrap();
+    let (_, e, path) = encoded(tmp.path(), &args, 2);
 
     // The rows and order of the encoder's split; the states are the positions at t, then their
     // change since t-1.
