@@ -8,8 +8,8 @@
 //! row blocks are read where they lie, and each tile runs start to end without leaving
 //! registers.
 //!
-//! The AVX-512 path and the portable one do the same fused multiply-adds in the same order, so
-//! they give the same bits (tested).
+//! The AVX-512 path, the AVX2 one and the portable one do the same fused multiply-adds in the
+//! same order, so they give the same bits (tested).
 
 /// Columns per vector; a tile is one or two vectors wide.
 pub const LANES: usize = 16;
@@ -75,11 +75,21 @@ pub fn tile(
         unsafe { shapes!(1 2 3 4 5 6 7 8 9 10 11 12) };
         return;
     }
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU has AVX2 and FMA (checked just above); every index is bounds-checked.
+        unsafe { portable_avx2(rows, nv, k, a, b, ldb, c, ldc, init) };
+        return;
+    }
     portable(rows, nv, k, a, b, ldb, c, ldc, init);
 }
 
 /// The same tile one element at a time with `mul_add` (fused, like the vector path).
+/// The tile without AVX-512: rows in blocks whose accumulators ([R][W], 12 vectors of 8 lanes,
+/// as many as AVX2's 16 registers hold beside B's and a broadcast) stay in registers over the
+/// whole inner dimension. The same fused multiply-adds in the same order as the AVX-512 path.
 #[allow(clippy::too_many_arguments)]
+#[inline(always)]
 fn portable(
     rows: usize,
     nv: usize,
@@ -91,19 +101,84 @@ fn portable(
     ldc: usize,
     init: Init,
 ) {
-    let width = nv * LANES;
-    for i in 0..rows {
-        for j in 0..width {
-            let mut s = match init {
-                Init::Zero => 0.0,
-                Init::Accumulate => c[i * ldc + j],
-                Init::Row(r) => r[j],
-            };
-            for p in 0..k {
-                s = a.data[i * a.rs + p * a.cs].mul_add(b[p * ldb + j], s);
-            }
-            c[i * ldc + j] = s;
+    match nv {
+        1 => blocks::<6, 16>(rows, k, a, b, ldb, c, ldc, init),
+        _ => blocks::<3, 32>(rows, k, a, b, ldb, c, ldc, init),
+    }
+}
+
+/// [`portable`] compiled for AVX2 and FMA (16 ymm registers, hardware fused multiply-adds).
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn portable_avx2(
+    rows: usize,
+    nv: usize,
+    k: usize,
+    a: Strided,
+    b: &[f32],
+    ldb: usize,
+    c: &mut [f32],
+    ldc: usize,
+    init: Init,
+) {
+    portable(rows, nv, k, a, b, ldb, c, ldc, init)
+}
+
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn blocks<const R: usize, const W: usize>(
+    rows: usize,
+    k: usize,
+    a: Strided,
+    b: &[f32],
+    ldb: usize,
+    c: &mut [f32],
+    ldc: usize,
+    init: Init,
+) {
+    let mut i = 0;
+    while i + R <= rows {
+        block::<R, W>(i, k, a, b, ldb, c, ldc, init);
+        i += R;
+    }
+    for i in i..rows {
+        block::<1, W>(i, k, a, b, ldb, c, ldc, init);
+    }
+}
+
+/// Rows `first..first + R` of the tile.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn block<const R: usize, const W: usize>(
+    first: usize,
+    k: usize,
+    a: Strided,
+    b: &[f32],
+    ldb: usize,
+    c: &mut [f32],
+    ldc: usize,
+    init: Init,
+) {
+    let mut acc = [[0.0f32; W]; R];
+    for (r, row) in acc.iter_mut().enumerate() {
+        match init {
+            Init::Zero => {}
+            Init::Accumulate => row.copy_from_slice(&c[(first + r) * ldc..][..W]),
+            Init::Row(x) => row.copy_from_slice(&x[..W]),
         }
+    }
+    for p in 0..k {
+        let bp: &[f32; W] = b[p * ldb..][..W].try_into().expect("W columns");
+        for (r, row) in acc.iter_mut().enumerate() {
+            let av = a.data[(first + r) * a.rs + p * a.cs];
+            for j in 0..W {
+                row[j] = av.mul_add(bp[j], row[j]);
+            }
+        }
+    }
+    for (r, row) in acc.iter().enumerate() {
+        c[(first + r) * ldc..][..W].copy_from_slice(row);
     }
 }
 

@@ -21,6 +21,17 @@ pub fn sigmoid(z: &mut [f32]) {
         // SAFETY: the CPU has AVX-512F (checked just above).
         return unsafe { sigmoid_avx512(z) };
     }
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2 (checked just above).
+        return unsafe { sigmoid_avx2(z) };
+    }
+    sigmoid_loop(z)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn sigmoid_avx2(z: &mut [f32]) {
     sigmoid_loop(z)
 }
 

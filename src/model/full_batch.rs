@@ -214,6 +214,17 @@ fn bias_gradient(delta: &[f32], n: usize, db: &mut Vec<f32>, init: Init) {
         // SAFETY: the CPU has AVX-512F (checked just above).
         return unsafe { column_sums_avx512(delta, n, db) };
     }
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2 (checked just above).
+        return unsafe { column_sums_avx2(delta, n, db) };
+    }
+    column_sums(delta, n, db)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn column_sums_avx2(delta: &[f32], n: usize, db: &mut [f32]) {
     column_sums(delta, n, db)
 }
 
@@ -237,6 +248,17 @@ fn sigmoid_backward(g: &mut [f32], a: &[f32]) {
         // SAFETY: the CPU has AVX-512F (checked just above).
         return unsafe { sigmoid_backward_avx512(g, a) };
     }
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2 (checked just above).
+        return unsafe { sigmoid_backward_avx2(g, a) };
+    }
+    Activation::Sigmoid.backward(g, a)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn sigmoid_backward_avx2(g: &mut [f32], a: &[f32]) {
     Activation::Sigmoid.backward(g, a)
 }
 
