@@ -467,6 +467,11 @@ fn pipeline_imports_trains_and_probes() {
         "{}",
         String::from_utf8_lossy(&o.stderr)
     );
+    // The two-frame floor needs to know which targets are positions: built-in tasks only.
+    let cfg = pve::stages::probe::ProbeConfig { two_frames: true, epochs: 1, hidden: 8, ..Default::default() };
+    let out = logs.tmp.path().join("probe");
+    let err = format!("{:#}", pve::stages::probe::probe(&root.join("logs/encode"), &out, &cfg).err().unwrap());
+    assert!(err.contains("probe.two_frames") && err.contains("imported"), "{err}");
 }
 
 /// `pve export` writes what `pve import` and the stock Python readers read back: lossless

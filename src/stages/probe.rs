@@ -419,7 +419,10 @@ pub fn probe(encode_dir: &Path, out: &Path, cfg: &ProbeConfig) -> Result<ProbeRe
     let truth = |s: &Split| Split { states: s.targets.clone(), targets: s.targets.clone() };
     let (tr, te) = (truth(tr), truth(te));
     inputs.push(("true_state".into(), tr, te));
-    if let (true, Some(builtin)) = (cfg.two_frames, task.builtin) {
+    if cfg.two_frames {
+        let Some(builtin) = task.builtin else {
+            bail!("probe.two_frames: task '{task}' is imported, so which of its targets are positions is unknown")
+        };
         let split = |s: &str| {
             Split::two_frames(&encode_dir.join(format!("trained_{s}.parquet")), &targets, builtin.position_targets())
         };

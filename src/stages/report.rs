@@ -503,31 +503,34 @@ fn distinct(values: &[String]) -> Vec<&str> {
 /// One setting's Table 1 with every encoder beside the trained one (Table 1's layout with
 /// the paper's baselines), and the trained encoder's error over the two-frame floor's.
 fn every_encoder(s: &mut String, r: &Rows, setting: &str, task: &str, camera: &str, targets: &[String]) {
-    let encoders = [
-        ("trained", "trained"),
-        ("random", "untrained"),
-        ("true_state", "true state"),
-        ("two_frames", "two true frames"),
-    ];
+    let find = |enc: &str, t: &str| r.find_task((task, camera), setting, enc, "test_mse", t);
+    let floor = targets.iter().any(|t| find("two_frames", t).is_some());
+    let encoders = [("trained", "trained"), ("random", "untrained"), ("true_state", "true state")]
+        .into_iter()
+        .chain(floor.then_some(("two_frames", "two true frames")))
+        .collect::<Vec<_>>();
     let _ = writeln!(s, "### {task} ({camera}), {setting}: test MSE per encoder\n");
     let head: String = encoders.iter().map(|(_, label)| format!(" {label} |")).collect();
+    let (ratio_head, ratio_rule) = if floor { (" trained / two frames |", " --- |") } else { ("", "") };
     let _ = writeln!(
         s,
-        "| target |{head} paper | trained / two frames |\n| --- |{} --- | --- |",
+        "| target |{head} paper |{ratio_head}\n| --- |{} --- |{ratio_rule}",
         " --- |".repeat(encoders.len())
     );
     for t in targets {
-        let find = |enc: &str| r.find_task((task, camera), setting, enc, "test_mse", t);
         let cells: String = encoders
             .iter()
-            .map(|(enc, _)| find(enc).map_or(" — |".to_string(), |i| format!(" {} |", r.cell(i))))
+            .map(|(enc, _)| find(enc, t).map_or(" — |".to_string(), |i| format!(" {} |", r.cell(i))))
             .collect();
-        let paper = find("trained").map_or(f64::NAN, |i| r.paper[i]);
-        let over_floor = match (find("trained"), find("two_frames")) {
-            (Some(i), Some(j)) => format!("{:.2}", r.mean[i] / r.mean[j]),
-            _ => "—".to_string(),
+        let paper = find("trained", t).map_or(f64::NAN, |i| r.paper[i]);
+        let over_floor = match (floor, find("trained", t), find("two_frames", t)) {
+            (false, ..) => String::new(),
+            (true, Some(i), Some(j)) if (r.mean[i] / r.mean[j]).is_finite() => {
+                format!(" {:.2} |", r.mean[i] / r.mean[j])
+            }
+            (true, ..) => " — |".to_string(),
         };
-        let _ = writeln!(s, "| {t} |{cells} {} | {over_floor} |", sig(paper));
+        let _ = writeln!(s, "| {t} |{cells} {} |{over_floor}", sig(paper));
     }
     s.push('\n');
 }
