@@ -88,6 +88,7 @@ pub fn tile(
 /// The tile without AVX-512: rows in blocks whose accumulators ([R][W], 12 vectors of 8 lanes,
 /// as many as AVX2's 16 registers hold beside B's and a broadcast) stay in registers over the
 /// whole inner dimension. The same fused multiply-adds in the same order as the AVX-512 path.
+/// The operands go one by one down to [`block`]: bundled in a struct, the fit ran 10x slower.
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn portable(
