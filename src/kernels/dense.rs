@@ -84,7 +84,6 @@ pub fn tile(
     portable(rows, nv, k, a, b, ldb, c, ldc, init);
 }
 
-/// The same tile one element at a time with `mul_add` (fused, like the vector path).
 /// The tile without AVX-512: rows in blocks whose accumulators ([R][W], 12 vectors of 8 lanes,
 /// as many as AVX2's 16 registers hold beside B's and a broadcast) stay in registers over the
 /// whole inner dimension. The same fused multiply-adds in the same order as the AVX-512 path.
