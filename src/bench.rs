@@ -190,6 +190,51 @@ pub fn nfq_bench(transitions: usize, epochs: usize, rounds: usize) -> Result<Str
     ))
 }
 
+/// The dense tile alone: one 12 x 32 tile of C = A B with inner dimension 250, on operands that
+/// stay in the core's L1 cache, `REPS` times; multiply-adds/s on one thread, then summed over
+/// every thread running its own tile at once (threads started together), medians over `rounds`.
+/// NFQ's fit (`nfq_bench`) is these tiles plus the sigmoid and bookkeeping, so this is what it
+/// can reach at most on this machine (virtual cores may share their physical core's units).
+pub fn dense_bench(rounds: usize) -> Result<String> {
+    use crate::kernels::dense::{Init, LANES, MR, Strided, tile};
+    anyhow::ensure!(rounds >= 1, "rounds must be at least 1");
+    const REPS: usize = 100_000;
+    let (k, n) = (250, 2 * LANES);
+    let a: Vec<f32> = (0..MR * k).map(|i| (i % 7) as f32 * 0.1).collect();
+    let b: Vec<f32> = (0..k * n).map(|i| (i % 5) as f32 * 0.1).collect();
+    let run = || {
+        let mut c = vec![0.0f32; MR * n];
+        let t = Instant::now();
+        for _ in 0..REPS {
+            tile(MR, 2, k, Strided { data: &a, rs: k, cs: 1 }, &b, n, &mut c, n, Init::Zero);
+            std::hint::black_box(&mut c);
+        }
+        (MR * n * k * REPS) as f64 / t.elapsed().as_secs_f64()
+    };
+    let threads = rayon::current_num_threads();
+    let (mut one, mut all) = (Vec::new(), Vec::new());
+    for _ in 0..rounds {
+        one.push(run());
+        let start = std::sync::Barrier::new(threads);
+        all.push(std::thread::scope(|s| {
+            let handles: Vec<_> = (0..threads)
+                .map(|_| {
+                    s.spawn(|| {
+                        start.wait();
+                        run()
+                    })
+                })
+                .collect();
+            handles.into_iter().map(|h| h.join().expect("a tile thread panicked")).sum::<f64>()
+        }));
+    }
+    Ok(format!(
+        "dense tile, 12 x 32 x 250 in L1: median {:.1} G multiply-adds/s on 1 thread, {:.1} G on {threads} threads at once, over {rounds} rounds\n",
+        crate::stats::median(one) / 1e9,
+        crate::stats::median(all) / 1e9
+    ))
+}
+
 /// KNN-MSE on `rows` random states of `dims` dimensions (3 target dimensions): the probe's
 /// k-d tree against a brute-force search over all pairs, alternated; both must agree.
 pub fn knn_bench(rows: usize, dims: usize, k: usize, rounds: usize) -> Result<String> {

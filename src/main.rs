@@ -355,6 +355,13 @@ enum BenchCmd {
         #[arg(long, default_value_t = 5)]
         rounds: usize,
     },
+    /// The dense tile alone on operands in L1, in multiply-adds/s on one thread and on every
+    /// thread at once: the ceiling of the NFQ fit's rate on this machine.
+    Dense {
+        /// Timed rounds; the median is reported.
+        #[arg(long, default_value_t = 3)]
+        rounds: usize,
+    },
     /// KNN-MSE (the probe's) through the k-d tree against the brute-force O(n^2) search it
     /// replaced, alternated, on random states.
     Knn {
@@ -551,6 +558,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Bench(BenchCmd::Train { size, steps, batch, alpha }) => {
             print!("{}", pve::bench::train_bench(size, steps, batch, alpha)?);
+            Ok(())
+        }
+        Command::Bench(BenchCmd::Dense { rounds }) => {
+            print!("{}", pve::bench::dense_bench(rounds)?);
             Ok(())
         }
         Command::Bench(BenchCmd::Knn { rows, dims, k, rounds }) => {

@@ -324,7 +324,7 @@ fn the_optimal_reference_is_the_best_sequence_on_a_short_horizon() {
 }
 
 #[test]
-fn bench_nfq_reports_the_fit_throughput() {
+fn bench_nfq_and_dense_report_the_fit_throughput_and_its_ceiling() {
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_pve"))
         .args(["bench", "nfq", "--transitions", "600", "--epochs", "2", "--rounds", "1"])
         .output()
@@ -333,6 +333,15 @@ fn bench_nfq_reports_the_fit_throughput() {
     let text = String::from_utf8_lossy(&out.stdout);
     let rate: f64 = text.split("median ").nth(1).and_then(|t| t.split(' ').next()).unwrap().parse().unwrap();
     assert!(rate > 0.0 && text.contains("600 transitions x 2 epochs"), "{text}");
+    // The tile's ceiling beside it.
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_pve"))
+        .args(["bench", "dense", "--rounds", "1"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8_lossy(&out.stdout);
+    let rates: Vec<f64> = text.split("median ").nth(1).unwrap().split(' ').filter_map(|w| w.parse().ok()).collect();
+    assert!(rates.len() >= 2 && rates.iter().all(|r| *r > 0.0), "{text}");
 }
 
 #[test]

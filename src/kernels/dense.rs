@@ -77,17 +77,17 @@ pub fn tile(
     }
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-        // SAFETY: the CPU has AVX2 and FMA (checked just above); every index is bounds-checked.
-        unsafe { portable_avx2(rows, nv, k, a, b, ldb, c, ldc, init) };
+        // SAFETY: the CPU has AVX2 and FMA (checked just above) and every index the tile
+        // reaches is inside the slices (asserted above).
+        unsafe { avx2::tile(rows, nv, k, a, b, ldb, c, ldc, init) };
         return;
     }
     portable(rows, nv, k, a, b, ldb, c, ldc, init);
 }
 
-/// The tile without AVX-512: rows in blocks whose accumulators ([R][W], 12 vectors of 8 lanes,
-/// as many as AVX2's 16 registers hold beside B's and a broadcast) stay in registers over the
-/// whole inner dimension. The same fused multiply-adds in the same order as the AVX-512 path.
-/// The operands go one by one down to [`block`]: bundled in a struct, the fit ran 10x slower.
+/// The tile on CPUs without AVX2 (and the reference the vector paths are tested against):
+/// rows in blocks of accumulators, the same fused multiply-adds in the same order as the vector
+/// paths.
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn portable(
@@ -105,24 +105,6 @@ fn portable(
         1 => blocks::<6, 16>(rows, k, a, b, ldb, c, ldc, init),
         _ => blocks::<3, 32>(rows, k, a, b, ldb, c, ldc, init),
     }
-}
-
-/// [`portable`] compiled for AVX2 and FMA (16 ymm registers, hardware fused multiply-adds).
-#[cfg(target_arch = "x86_64")]
-#[allow(clippy::too_many_arguments)]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn portable_avx2(
-    rows: usize,
-    nv: usize,
-    k: usize,
-    a: Strided,
-    b: &[f32],
-    ldb: usize,
-    c: &mut [f32],
-    ldc: usize,
-    init: Init,
-) {
-    portable(rows, nv, k, a, b, ldb, c, ldc, init)
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -227,6 +209,99 @@ mod avx512 {
             for (i, row) in acc.iter().enumerate() {
                 for (v, x) in row.iter().enumerate() {
                     _mm512_storeu_ps(cp.add(i * ldc + v * LANES), *x);
+                }
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use std::arch::x86_64::*;
+
+    use super::{Init, Strided};
+
+    /// Rows per block: 6 x 2 accumulators, 2 vectors of B and a broadcast take 15 of the 16
+    /// registers. (3 rows by 32 columns, the other shape that fits, has to reload B for every
+    /// row: 15 loads per 12 multiply-adds, more than the cores' two 256-bit loads a cycle.)
+    const R: usize = 6;
+
+    /// The tile in 16-column halves, each in blocks of [`R`] rows.
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn tile(
+        rows: usize,
+        nv: usize,
+        k: usize,
+        a: Strided,
+        b: &[f32],
+        ldb: usize,
+        c: &mut [f32],
+        ldc: usize,
+        init: Init,
+    ) {
+        // SAFETY (the whole body): the caller checked that the tile is inside the slices.
+        unsafe {
+            for col in (0..nv).map(|h| 16 * h) {
+                let mut i = 0;
+                while i + R <= rows {
+                    block::<R>(i, col, k, a, b, ldb, c, ldc, init);
+                    i += R;
+                }
+                match rows - i {
+                    0 => {}
+                    1 => block::<1>(i, col, k, a, b, ldb, c, ldc, init),
+                    2 => block::<2>(i, col, k, a, b, ldb, c, ldc, init),
+                    3 => block::<3>(i, col, k, a, b, ldb, c, ldc, init),
+                    4 => block::<4>(i, col, k, a, b, ldb, c, ldc, init),
+                    _ => block::<5>(i, col, k, a, b, ldb, c, ldc, init),
+                }
+            }
+        }
+    }
+
+    /// Rows `first..first + N`, columns `col..col + 16` of the tile.
+    #[allow(clippy::too_many_arguments)]
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn block<const N: usize>(
+        first: usize,
+        col: usize,
+        k: usize,
+        a: Strided,
+        b: &[f32],
+        ldb: usize,
+        c: &mut [f32],
+        ldc: usize,
+        init: Init,
+    ) {
+        // SAFETY (the whole body): inside the tile, which the caller checked.
+        unsafe {
+            let ap = a.data.as_ptr().add(first * a.rs);
+            let bp = b.as_ptr().add(col);
+            let cp = c.as_mut_ptr().add(first * ldc + col);
+            let mut acc = [[_mm256_setzero_ps(); 2]; N];
+            for (i, row) in acc.iter_mut().enumerate() {
+                for (v, x) in row.iter_mut().enumerate() {
+                    *x = match init {
+                        Init::Zero => _mm256_setzero_ps(),
+                        Init::Accumulate => _mm256_loadu_ps(cp.add(i * ldc + 8 * v)),
+                        Init::Row(r) => _mm256_loadu_ps(r.as_ptr().add(col + 8 * v)),
+                    };
+                }
+            }
+            for p in 0..k {
+                let b0 = _mm256_loadu_ps(bp.add(p * ldb));
+                let b1 = _mm256_loadu_ps(bp.add(p * ldb + 8));
+                for (i, row) in acc.iter_mut().enumerate() {
+                    let s = _mm256_broadcast_ss(&*ap.add(i * a.rs + p * a.cs));
+                    row[0] = _mm256_fmadd_ps(s, b0, row[0]);
+                    row[1] = _mm256_fmadd_ps(s, b1, row[1]);
+                }
+            }
+            for (i, row) in acc.iter().enumerate() {
+                for (v, x) in row.iter().enumerate() {
+                    _mm256_storeu_ps(cp.add(i * ldc + 8 * v), *x);
                 }
             }
         }

@@ -42,15 +42,15 @@ impl Strips {
         self.n = n;
         self.data.clear();
         self.data.resize(k * n, 0.0);
-        for s in (0..n).step_by(STRIP) {
-            let w = STRIP.min(n - s);
-            let strip = &mut self.data[s * k..][..k * w];
+        // Strip by strip on every core: done once per gradient, it is otherwise serial time.
+        self.data.par_chunks_mut(k * STRIP).enumerate().for_each(|(i, strip)| {
+            let (s, w) = (i * STRIP, strip.len() / k);
             for p in 0..rows {
                 for j in s..(s + w).min(cols) {
                     strip[p * w + j - s] = m[p * rs + j * cs];
                 }
             }
-        }
+        });
     }
 
     /// Strip `s`'s first column, width and rows.
@@ -318,14 +318,14 @@ impl FullBatch {
         for l in 0..layers {
             let (fan_in, fan_out, n_pad) = (net.sizes[l], net.sizes[l + 1], layout.widths[l + 1]);
             let w = &mut total.weights[l];
-            w.clear();
-            for i in 0..fan_in {
-                w.extend_from_slice(&parts[0].dw[l][i * n_pad..][..fan_out]);
-                let row = &mut w[i * fan_out..];
+            w.resize(fan_in * fan_out, 0.0);
+            // Row by row on every core (each row's sum still in partition order).
+            w.par_chunks_mut(fan_out).with_min_len(8).enumerate().for_each(|(i, row)| {
+                row.copy_from_slice(&parts[0].dw[l][i * n_pad..][..fan_out]);
                 for part in &parts[1..] {
                     row.iter_mut().zip(&part.dw[l][i * n_pad..][..fan_out]).for_each(|(s, v)| *s += v);
                 }
-            }
+            });
             let b = &mut total.biases[l];
             b.clear();
             b.extend_from_slice(&parts[0].db[l][..fan_out]);

@@ -3,6 +3,8 @@
 //! (and then that weight is left alone for one step). NFQ fits its Q-network with it, as
 //! Riedmiller's NFQ does.
 
+use rayon::prelude::*;
+
 use crate::model::mlp::{Gradients, Mlp};
 
 /// Step-size factors and bounds.
@@ -30,22 +32,33 @@ impl Rprop {
     pub fn step(&mut self, net: &mut Mlp, g: &Gradients) {
         let step_max = self.step_max;
         for (((w, g), s), p) in net.params_mut().into_iter().zip(g.slices()).zip(&mut self.step).zip(&mut self.prev) {
-            for (((w, &g), s), p) in w.iter_mut().zip(g).zip(s.iter_mut()).zip(p.iter_mut()) {
-                let mut g = g;
-                let sign = g * *p;
-                if sign > 0.0 {
-                    *s = (*s * UP).min(step_max);
-                } else if sign < 0.0 {
-                    *s = (*s * DOWN).max(STEP_MIN);
-                    g = 0.0;
-                }
-                if g > 0.0 {
-                    *w -= *s;
-                } else if g < 0.0 {
-                    *w += *s;
-                }
-                *p = g;
-            }
+            // In chunks on every core: NFQ's fits take a step after every full-batch gradient,
+            // whose own work runs on every core.
+            let chunks = w.par_chunks_mut(CHUNK).zip(g.par_chunks(CHUNK)).zip(s.par_chunks_mut(CHUNK));
+            chunks.zip(p.par_chunks_mut(CHUNK)).for_each(|(((w, g), s), p)| update(w, g, s, p, step_max));
         }
+    }
+}
+
+/// Parameters per parallel chunk of a step.
+const CHUNK: usize = 4096;
+
+/// One chunk of parameters: weights, gradients, step sizes, last gradients.
+fn update(w: &mut [f32], g: &[f32], s: &mut [f32], p: &mut [f32], step_max: f32) {
+    for (((w, &g), s), p) in w.iter_mut().zip(g).zip(s.iter_mut()).zip(p.iter_mut()) {
+        let mut g = g;
+        let sign = g * *p;
+        if sign > 0.0 {
+            *s = (*s * UP).min(step_max);
+        } else if sign < 0.0 {
+            *s = (*s * DOWN).max(STEP_MIN);
+            g = 0.0;
+        }
+        if g > 0.0 {
+            *w -= *s;
+        } else if g < 0.0 {
+            *w += *s;
+        }
+        *p = g;
     }
 }
