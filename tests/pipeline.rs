@@ -274,6 +274,7 @@ fn shipped_pipelines_parse() {
             "cartpole-static",
             "cartpole-static-128",
             "cartpole-static-96",
+            "cartpole-static-hold",
             "pendulum",
             "pendulum-auto",
             "pendulum-ramp-start",
