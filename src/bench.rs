@@ -190,33 +190,35 @@ pub fn nfq_bench(transitions: usize, epochs: usize, rounds: usize) -> Result<Str
     ))
 }
 
-/// The dense tile alone: one 12 x 32 tile of C = A B with inner dimension 250, on operands that
-/// stay in the core's L1 cache, `REPS` times; multiply-adds/s on one thread, then summed over
-/// every thread running its own tile at once (threads started together), medians over `rounds`.
-/// NFQ's fit (`nfq_bench`) is these tiles plus the sigmoid and bookkeeping, so this is what it
-/// can reach at most on this machine (virtual cores may share their physical core's units).
-pub fn dense_bench(rounds: usize) -> Result<String> {
+/// The dense tile alone: one 12 x 32 tile of C = A B with inner dimension 250 (the shape of
+/// the fit's hidden-layer tiles; A 12 KB and B 32 KB stay in the core's L1 and L2 caches),
+/// `reps` times; multiply-adds/s on one thread, then on every thread running its own tiles at
+/// once (their total over the wall time from a common start to the last one's end), medians
+/// over `rounds`. NFQ's fit (`nfq_bench`) is these tiles plus the sigmoid and bookkeeping, so
+/// this is what it can reach at most on this machine (virtual cores may share their physical
+/// core's units).
+pub fn dense_bench(reps: usize, rounds: usize) -> Result<String> {
     use crate::kernels::dense::{Init, LANES, MR, Strided, tile};
-    anyhow::ensure!(rounds >= 1, "rounds must be at least 1");
-    const REPS: usize = 100_000;
+    anyhow::ensure!(reps >= 1 && rounds >= 1, "reps and rounds must be at least 1");
     let (k, n) = (250, 2 * LANES);
+    let macs = (MR * n * k * reps) as f64;
     let a: Vec<f32> = (0..MR * k).map(|i| (i % 7) as f32 * 0.1).collect();
     let b: Vec<f32> = (0..k * n).map(|i| (i % 5) as f32 * 0.1).collect();
     let run = || {
         let mut c = vec![0.0f32; MR * n];
-        let t = Instant::now();
-        for _ in 0..REPS {
+        for _ in 0..reps {
             tile(MR, 2, k, Strided { data: &a, rs: k, cs: 1 }, &b, n, &mut c, n, Init::Zero);
             std::hint::black_box(&mut c);
         }
-        (MR * n * k * REPS) as f64 / t.elapsed().as_secs_f64()
     };
     let threads = rayon::current_num_threads();
     let (mut one, mut all) = (Vec::new(), Vec::new());
     for _ in 0..rounds {
-        one.push(run());
-        let start = std::sync::Barrier::new(threads);
-        all.push(std::thread::scope(|s| {
+        let t = Instant::now();
+        run();
+        one.push(macs / t.elapsed().as_secs_f64());
+        let start = std::sync::Barrier::new(threads + 1);
+        let seconds = std::thread::scope(|s| {
             let handles: Vec<_> = (0..threads)
                 .map(|_| {
                     s.spawn(|| {
@@ -225,11 +227,15 @@ pub fn dense_bench(rounds: usize) -> Result<String> {
                     })
                 })
                 .collect();
-            handles.into_iter().map(|h| h.join().expect("a tile thread panicked")).sum::<f64>()
-        }));
+            start.wait();
+            let t = Instant::now();
+            handles.into_iter().for_each(|h| h.join().expect("a tile thread panicked"));
+            t.elapsed().as_secs_f64()
+        });
+        all.push(threads as f64 * macs / seconds);
     }
     Ok(format!(
-        "dense tile, 12 x 32 x 250 in L1: median {:.1} G multiply-adds/s on 1 thread, {:.1} G on {threads} threads at once, over {rounds} rounds\n",
+        "dense tile, 12 x 32 x 250: median {:.2} G multiply-adds/s on 1 thread, {:.2} G on {threads} threads at once, over {rounds} rounds\n",
         crate::stats::median(one) / 1e9,
         crate::stats::median(all) / 1e9
     ))

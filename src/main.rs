@@ -355,9 +355,13 @@ enum BenchCmd {
         #[arg(long, default_value_t = 5)]
         rounds: usize,
     },
-    /// The dense tile alone on operands in L1, in multiply-adds/s on one thread and on every
-    /// thread at once: the ceiling of the NFQ fit's rate on this machine.
+    /// The dense tile alone (the NFQ fit's hidden-layer shape, operands in cache), in
+    /// multiply-adds/s on one thread and on every thread at once: the ceiling of the fit's rate
+    /// on this machine.
     Dense {
+        /// Tiles per timed run.
+        #[arg(long, default_value_t = 100_000)]
+        reps: usize,
         /// Timed rounds; the median is reported.
         #[arg(long, default_value_t = 3)]
         rounds: usize,
@@ -560,8 +564,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             print!("{}", pve::bench::train_bench(size, steps, batch, alpha)?);
             Ok(())
         }
-        Command::Bench(BenchCmd::Dense { rounds }) => {
-            print!("{}", pve::bench::dense_bench(rounds)?);
+        Command::Bench(BenchCmd::Dense { reps, rounds }) => {
+            print!("{}", pve::bench::dense_bench(reps, rounds)?);
             Ok(())
         }
         Command::Bench(BenchCmd::Knn { rows, dims, k, rounds }) => {

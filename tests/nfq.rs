@@ -333,15 +333,16 @@ fn bench_nfq_and_dense_report_the_fit_throughput_and_its_ceiling() {
     let text = String::from_utf8_lossy(&out.stdout);
     let rate: f64 = text.split("median ").nth(1).and_then(|t| t.split(' ').next()).unwrap().parse().unwrap();
     assert!(rate > 0.0 && text.contains("600 transitions x 2 epochs"), "{text}");
-    // The tile's ceiling beside it.
+    // The tile's ceiling beside it: two rates, one thread and all.
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_pve"))
-        .args(["bench", "dense", "--rounds", "1"])
+        .args(["bench", "dense", "--reps", "200", "--rounds", "1"])
         .output()
         .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let text = String::from_utf8_lossy(&out.stdout);
-    let rates: Vec<f64> = text.split("median ").nth(1).unwrap().split(' ').filter_map(|w| w.parse().ok()).collect();
-    assert!(rates.len() >= 2 && rates.iter().all(|r| *r > 0.0), "{text}");
+    let rate =
+        |after: &str| -> f64 { text.split(after).nth(1).and_then(|t| t.split(' ').next()).unwrap().parse().unwrap() };
+    assert!(rate("median ") > 0.0 && rate("thread, ") > 0.0 && text.contains("threads at once"), "{text}");
 }
 
 #[test]

@@ -1,6 +1,6 @@
 //! The dense MLP's register-tiled product for full-batch fits: C (+)= A B on one tile of C,
-//! `MR` rows by 16 or 32 columns, its accumulators held in registers over the whole inner
-//! dimension.
+//! `MR` rows by 16 or 32 columns, in blocks whose accumulators stay in registers over the
+//! whole inner dimension (the whole tile on AVX-512, 6 rows by 16 columns on AVX2).
 //!
 //! Why our own and not the `gemm` crate's: a full-batch NFQ fit multiplies the same weights by
 //! hundreds of small row blocks per epoch, and a general GEMM repacks both operands on every
@@ -85,9 +85,10 @@ pub fn tile(
     portable(rows, nv, k, a, b, ldb, c, ldc, init);
 }
 
-/// The tile on CPUs without AVX2 (and the reference the vector paths are tested against):
-/// rows in blocks of accumulators, the same fused multiply-adds in the same order as the vector
-/// paths.
+/// The tile on CPUs without AVX2 and FMA (and the reference the vector paths are tested
+/// against): rows in blocks of accumulators, the same fused multiply-adds in the same order as
+/// the vector paths. The operands go one by one down to [`block`]: bundled in a struct, this
+/// loop's AVX2 build ran the fit 10x slower.
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn portable(
@@ -222,11 +223,15 @@ mod avx2 {
     use super::{Init, Strided};
 
     /// Rows per block: 6 x 2 accumulators, 2 vectors of B and a broadcast take 15 of the 16
-    /// registers. (3 rows by 32 columns, the other shape that fits, has to reload B for every
-    /// row: 15 loads per 12 multiply-adds, more than the cores' two 256-bit loads a cycle.)
+    /// registers. (3 rows by 32 columns, the other shape whose accumulators fit, leaves no
+    /// register for B: compiled, it reloaded B for every row, 15 loads per 12 multiply-adds,
+    /// and ran the fit 1.15-1.5x slower.)
     const R: usize = 6;
 
     /// The tile in 16-column halves, each in blocks of [`R`] rows.
+    ///
+    /// # Safety
+    /// The CPU has AVX2 and FMA, and the slices hold every element [`super::tile`] asserts.
     #[allow(clippy::too_many_arguments)]
     #[target_feature(enable = "avx2,fma")]
     pub unsafe fn tile(
@@ -337,6 +342,14 @@ mod tests {
                     let mut p = start.clone();
                     portable(rows, nv, k, a, &b, ldb, &mut p, ldc, init);
                     assert_eq!(c, p, "rows {rows}, vectors {nv}, init {which}");
+                    // The AVX2 tile too where the dispatch above took AVX-512.
+                    #[cfg(target_arch = "x86_64")]
+                    if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+                        let mut v = start.clone();
+                        // SAFETY: the CPU has AVX2 and FMA; `tile` above checked the bounds.
+                        unsafe { avx2::tile(rows, nv, k, a, &b, ldb, &mut v, ldc, init) };
+                        assert_eq!(v, p, "AVX2: rows {rows}, vectors {nv}, init {which}");
+                    }
                     for i in 0..MR {
                         for j in 0..ldc {
                             let got = c[i * ldc + j] as f64;

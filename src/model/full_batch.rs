@@ -290,6 +290,7 @@ impl FullBatch {
         loss: impl Fn(usize, &[f32], &mut [f32]) -> f32 + Sync,
     ) -> (f32, &'s Gradients) {
         assert!(n >= 1, "a gradient needs at least one row");
+        assert!(net.sizes.iter().all(|&s| s >= 1), "every layer needs a unit: {:?}", net.sizes);
         assert_eq!(net.activation, Activation::Sigmoid, "the fused gradient is the sigmoid network's");
         let d_in = net.sizes[0];
         assert_eq!(x.len(), n * d_in);
