@@ -275,6 +275,7 @@ fn shipped_pipelines_parse() {
             "cartpole-static-128",
             "cartpole-static-96",
             "cartpole-static-hold",
+            "cartpole-static-hold-auto",
             "pendulum",
             "pendulum-auto",
             "pendulum-ramp-start",
