@@ -1,10 +1,11 @@
 """Which true positions the position states hold at each training snapshot.
 
-A training run's snapshots.parquet encodes the same held-out frames every `eval_every` steps
-(`snapshot_frames` of them, 200 by default: 10 episodes). For each snapshot this fits the true
-positions (cart-pole: x, cos theta, sin theta; pendulum: cos theta, sin theta) linearly from
-the position states p, two-fold by episode, and prints the normalised held-out MSE: 0 means a
-linear readout, about 1 or more means the states do not hold the target. Read beside the
+A training run's snapshots.parquet encodes the same frames of its held-out episodes every
+`snapshot_every` steps (`snapshot_frames` of them, 200 by default: 10 episodes). For each
+snapshot this fits the true positions (cart-pole: x, cos theta, sin theta; pendulum: cos
+theta, sin theta) linearly from the position states p, two-fold by episode, and prints the
+normalised held-out MSE: 0 means a linear readout, about 1 or more means the states do not
+hold the target linearly (they may still hold it nonlinearly, as a probe would show). Read beside the
 training log (the phase and alpha columns), it shows when a target is learned, or that it
 never is, well before a probe runs. The frames are few, so read it for what is learned, not
 for its digits.
