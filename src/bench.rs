@@ -8,7 +8,6 @@ use anyhow::Result;
 
 use crate::data::dataset::CollectArgs;
 use crate::data::dataset::Dataset;
-use crate::data::sim::Simulator;
 use crate::stages::collect::{self, CollectOptions};
 
 /// Collect throughput: raw MuJoCo step + render on one thread (the ceiling), then the whole
@@ -23,7 +22,7 @@ pub fn collect_bench(args: &CollectArgs, max_workers: usize) -> Result<String> {
         args.task, args.camera, args.size, args.episodes, args.steps
     );
 
-    let mut sim = Simulator::with_camera(args.task, &args.camera, args.size as usize)?;
+    let mut sim = args.simulator()?;
     let t = Instant::now();
     for id in 0..args.episodes {
         std::hint::black_box(args.record(&mut sim, id)?);

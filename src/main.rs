@@ -281,6 +281,9 @@ struct DataArgs {
     /// Control steps each random action is held before the next is drawn.
     #[arg(long, default_value_t = 1)]
     action_hold: u32,
+    /// Rendered samples per pixel along each side; each pixel is their mean (anti-aliasing).
+    #[arg(long, default_value_t = 1)]
+    supersample: u32,
 }
 
 impl DataArgs {
@@ -294,6 +297,7 @@ impl DataArgs {
             seed: self.seed,
             episodes_per_file: self.episodes_per_file,
             action_hold: self.action_hold,
+            supersample: self.supersample,
         }
     }
 }

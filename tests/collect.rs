@@ -27,6 +27,7 @@ fn small(task: Task, camera: &str) -> CollectArgs {
         seed: 7,
         episodes_per_file: 2,
         action_hold: 1,
+        supersample: 1,
     }
 }
 
@@ -67,7 +68,7 @@ fn digest_dir(dir: &Path, prefix: &str) -> Vec<(String, String)> {
 #[test]
 fn every_view_renders_a_visible_moving_scene() {
     for (task, camera) in all_views() {
-        let mut sim = Simulator::with_camera(task, camera, 32).unwrap();
+        let mut sim = Simulator::with_camera(task, camera, 32, 1).unwrap();
         let ep = episode::record(&mut sim, 3, 0, 6, 32, 1).unwrap();
         for t in 0..ep.steps {
             let (mean, std) = stats(ep.image(t));
@@ -86,8 +87,8 @@ fn every_view_renders_a_visible_moving_scene() {
 
 #[test]
 fn cartpole_cameras_see_differently() {
-    let mut moving = Simulator::with_camera(Task::Cartpole, "moving", 32).unwrap();
-    let mut fixed = Simulator::with_camera(Task::Cartpole, "static", 32).unwrap();
+    let mut moving = Simulator::with_camera(Task::Cartpole, "moving", 32, 1).unwrap();
+    let mut fixed = Simulator::with_camera(Task::Cartpole, "static", 32, 1).unwrap();
     let a = episode::record(&mut moving, 1, 0, 3, 32, 1).unwrap();
     let b = episode::record(&mut fixed, 1, 0, 3, 32, 1).unwrap();
     assert_eq!(a.qpos, b.qpos, "same seed must give the same physics whatever the camera");
@@ -150,7 +151,7 @@ fn reader_returns_what_was_recorded_and_physics_replays() {
         let read: Vec<Episode> = Dataset::open(tmp.path()).unwrap().read_all().unwrap();
         assert_eq!(read.len(), 6);
 
-        let mut sim = Simulator::with_camera(task, camera, 24).unwrap();
+        let mut sim = Simulator::with_camera(task, camera, 24, 1).unwrap();
         for ep in &read {
             let direct = episode::record(&mut sim, args.seed, ep.id, 5, 24, 1).unwrap();
             assert_eq!(&direct, ep, "{task}/{camera}: episode {} differs after the round trip", ep.id);
@@ -201,6 +202,39 @@ fn held_actions_change_only_where_a_block_starts_and_the_hold_is_recorded() {
         "a hold of 1 is left out, so older datasets keep their bytes: {}",
         json(&b)
     );
+}
+
+#[test]
+fn supersampled_frames_are_the_box_mean_of_a_larger_render_and_are_recorded() {
+    let (n, k) = (16, 4);
+    let mut fine = Simulator::with_camera(Task::Cartpole, "static", n * k, 1).unwrap();
+    let mut coarse = Simulator::with_camera(Task::Cartpole, "static", n, 1).unwrap();
+    let mut smooth = Simulator::with_camera(Task::Cartpole, "static", n, k).unwrap();
+    for (x, theta) in [(0.0, 0.3), (0.83, -1.2), (-1.4, 2.9)] {
+        let (mut big, mut plain, mut averaged) = (vec![], vec![], vec![]);
+        for (sim, out) in [(&mut fine, &mut big), (&mut coarse, &mut plain), (&mut smooth, &mut averaged)] {
+            sim.reset(&[x, theta], &[0.0, 0.0]);
+            sim.render_into(out).unwrap();
+        }
+        assert_eq!(averaged.len(), n * n * 3);
+        for (i, &v) in averaged.iter().enumerate() {
+            let (y, xp, c) = (i / (n * 3), (i / 3) % n, i % 3);
+            let sum: u32 = (0..k * k).map(|j| big[((y * k + j / k) * n * k + xp * k + j % k) * 3 + c] as u32).sum();
+            let mean = (sum as f64 / (k * k) as f64).round() as u8;
+            assert_eq!(v, mean, "x = {x}: pixel ({y}, {xp}) channel {c} is not the mean of its {k} x {k} block");
+        }
+        assert!(differing_pixels(&averaged, &plain) >= 8, "x = {x}: supersampling changed almost nothing");
+    }
+
+    let tmp = tempfile::tempdir().unwrap();
+    let args = CollectArgs { supersample: 2, episodes: 2, ..small(Task::Pendulum, "front") };
+    collect::collect(&args, tmp.path(), &opts(2, None)).unwrap();
+    let json = std::fs::read_to_string(tmp.path().join("dataset.json")).unwrap();
+    assert!(json.contains("\"supersample\": 2"), "dataset.json must record supersample: {json}");
+    for bad in [0, 9] {
+        let err = CollectArgs { supersample: bad, ..args.clone() }.validate().unwrap_err().to_string();
+        assert!(err.contains("supersample"), "supersample = {bad}: {err}");
+    }
 }
 
 #[test]

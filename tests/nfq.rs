@@ -273,7 +273,7 @@ fn the_control_state_is_position_and_alpha_times_the_last_step() {
     let task = Task::Pendulum;
     for repeat in [1usize, 4] {
         let cfg = NfqConfig { action_repeat: Some(repeat), horizon: Some(8 * repeat), ..Default::default() };
-        let mut sim = Simulator::with_camera(task, "front", 16).unwrap();
+        let mut sim = Simulator::with_camera(task, "front", 16, 1).unwrap();
         let stats = (vec![0.0; 6], vec![1.0; 6]);
         let mut env = TaskEnv::new(&mut sim, View::Encoder { enc: &enc, alpha }, &cfg, stats);
         let s0 = env.reset().unwrap();
@@ -281,7 +281,7 @@ fn the_control_state_is_position_and_alpha_times_the_last_step() {
         let o2 = env.step(0).unwrap(); // -1 torque
 
         // The same by hand: every control step rendered.
-        let mut by_hand = Simulator::with_camera(task, "front", 16).unwrap();
+        let mut by_hand = Simulator::with_camera(task, "front", 16, 1).unwrap();
         let (qpos, qvel) = task.control_start();
         by_hand.reset(&qpos, &qvel);
         let mut frames = Vec::new();
@@ -302,6 +302,17 @@ fn the_control_state_is_position_and_alpha_times_the_last_step() {
             assert!(close(&o.state[3..], &v), "repeat {repeat}: s_v at step {t}: {:?} vs {v:?}", &o.state[3..]);
         }
         assert!(o1.reward > 0.0 && o1.rescaled == o1.reward - repeat as f64);
+    }
+}
+
+#[test]
+fn nfq_renders_as_the_training_collect_did() {
+    use pve::stages::nfq::collect_supersample;
+    let record = |v: serde_json::Value| serde_json::json!({ "data_collect": { "camera": "front", "supersample": v } });
+    assert_eq!(collect_supersample(&serde_json::json!({ "data_collect": { "camera": "front" } })).unwrap(), 1);
+    assert_eq!(collect_supersample(&record(serde_json::json!(4))).unwrap(), 4);
+    for bad in [serde_json::json!("4"), serde_json::json!(0), serde_json::json!(2.5)] {
+        assert!(collect_supersample(&record(bad.clone())).is_err(), "supersample {bad} was accepted");
     }
 }
 

@@ -276,6 +276,7 @@ fn shipped_pipelines_parse() {
             "cartpole-static-96",
             "cartpole-static-hold",
             "cartpole-static-hold-auto",
+            "cartpole-static-hold-supersample",
             "pendulum",
             "pendulum-auto",
             "pendulum-ramp-start",

@@ -33,6 +33,11 @@ pub struct CollectArgs {
     /// existed keep their bytes and fingerprints.
     #[serde(default = "one", skip_serializing_if = "is_one")]
     pub action_hold: u32,
+    /// Rendered samples per frame pixel along each side: each pixel is the mean of
+    /// `supersample` x `supersample` rendered pixels (area anti-aliasing). Left out at 1, as
+    /// `action_hold`.
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub supersample: u32,
 }
 
 fn one() -> u32 {
@@ -55,6 +60,7 @@ impl CollectArgs {
             seed: 0,
             episodes_per_file: 100,
             action_hold: 1,
+            supersample: 1,
         }
     }
 
@@ -74,7 +80,13 @@ impl CollectArgs {
             self.action_hold,
             self.steps
         );
+        sim::check_supersample(self.size as usize, self.supersample as usize)?;
         Ok(())
+    }
+
+    /// A simulator that renders this dataset's frames.
+    pub fn simulator(&self) -> Result<sim::Simulator> {
+        sim::Simulator::with_camera(self.task, &self.camera, self.size as usize, self.supersample as usize)
     }
 
     /// Records episode `id` of this dataset: its seed, length, frame size and action hold.

@@ -18,25 +18,30 @@ pub struct Simulator {
     data: MjData<Box<MjModel>>,
     renderer: Option<MjRenderer>,
     size: usize,
+    /// Each frame pixel is the mean of `supersample` x `supersample` rendered pixels.
+    supersample: usize,
 }
 
 impl Simulator {
     /// A simulator without a renderer (re-simulation, true-state control).
     pub fn headless(task: Task) -> Result<Self> {
         let model = load_model(task, 0)?;
-        Ok(Simulator { task, data: MjData::new(Box::new(model)), renderer: None, size: 0 })
+        Ok(Simulator { task, data: MjData::new(Box::new(model)), renderer: None, size: 0, supersample: 1 })
     }
 
-    /// A simulator that renders `size` x `size` RGB frames from `camera`.
-    pub fn with_camera(task: Task, camera: &str, size: usize) -> Result<Self> {
+    /// A simulator that renders `size` x `size` RGB frames from `camera`, each pixel the mean
+    /// of `supersample` x `supersample` rendered pixels (1: one sample per pixel).
+    pub fn with_camera(task: Task, camera: &str, size: usize, supersample: usize) -> Result<Self> {
         let camera = task.camera(camera)?;
         check_size(size)?;
-        let model = load_model(task, size)?;
+        check_supersample(size, supersample)?;
+        let rendered = size * supersample;
+        let model = load_model(task, rendered)?;
         let cam_id =
             model.camera(camera).with_context(|| format!("task '{task}': camera '{camera}' missing from its MJCF"))?.id;
         let renderer = MjRenderer::builder()
-            .width(size as u32)
-            .height(size as u32)
+            .width(rendered as u32)
+            .height(rendered as u32)
             .camera(MjvCamera::new_fixed(cam_id))
             .build(&model)
             .map_err(|e| {
@@ -45,7 +50,7 @@ impl Simulator {
                      libegl1 libegl-mesa0 libgl1-mesa-dri provide one (./setup.sh deps installs them)"
                 )
             })?;
-        Ok(Simulator { task, data: MjData::new(Box::new(model)), renderer: Some(renderer), size })
+        Ok(Simulator { task, data: MjData::new(Box::new(model)), renderer: Some(renderer), size, supersample })
     }
 
     pub fn task(&self) -> Task {
@@ -103,10 +108,42 @@ impl Simulator {
         renderer.sync_data(&mut self.data).map_err(|e| anyhow::anyhow!("render: {e}"))?;
         renderer.render().map_err(|e| anyhow::anyhow!("render: {e}"))?;
         let rgb = renderer.rgb_flat().context("render: RGB buffer disabled")?;
-        ensure!(rgb.len() == self.size * self.size * 3, "render: unexpected buffer size");
-        out.extend_from_slice(rgb);
+        let (n, k) = (self.size, self.supersample);
+        ensure!(rgb.len() == n * k * n * k * 3, "render: unexpected buffer size");
+        if k == 1 {
+            out.extend_from_slice(rgb);
+            return Ok(());
+        }
+        // Box filter: a frame pixel's value is its area's mean colour, so an edge that crosses
+        // a pixel shades it by the share of samples it covers, and motion within a pixel shows
+        // in steps of 1/supersample pixel instead of only where an edge crosses its centre.
+        let (row, area) = (n * k * 3, (k * k) as u32);
+        for y in 0..n {
+            for x in 0..n {
+                for c in 0..3 {
+                    let mut sum = 0u32;
+                    for dy in 0..k {
+                        let start = (y * k + dy) * row + x * k * 3 + c;
+                        sum += (0..k).map(|dx| rgb[start + dx * 3] as u32).sum::<u32>();
+                    }
+                    out.push(((sum + area / 2) / area) as u8);
+                }
+            }
+        }
         Ok(())
     }
+}
+
+/// Largest rendered side (frame side x supersample), the offscreen buffer's.
+pub const MAX_RENDERED: usize = 4096;
+
+pub fn check_supersample(size: usize, supersample: usize) -> Result<()> {
+    ensure!(
+        (1..=8).contains(&supersample) && size * supersample <= MAX_RENDERED,
+        "supersample = {supersample}: expected 1 to 8, with size x supersample ({size} x {supersample}) at most \
+         {MAX_RENDERED} px"
+    );
+    Ok(())
 }
 
 pub fn check_size(size: usize) -> Result<()> {

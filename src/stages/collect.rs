@@ -103,7 +103,7 @@ pub fn collect(args: &CollectArgs, out: &Path, opts: &CollectOptions) -> Result<
             let (next, abort, work) = (&next, &abort, &work);
             s.spawn(move || {
                 let run = || -> Result<()> {
-                    let mut sim = Simulator::with_camera(args.task, &args.camera, args.size as usize)?;
+                    let mut sim = args.simulator()?;
                     while !abort.load(Ordering::Relaxed) {
                         let Some(&id) = work.get(next.fetch_add(1, Ordering::Relaxed)) else {
                             break;
@@ -332,6 +332,8 @@ struct CollectSection {
     episodes_per_file: u32,
     #[serde(default = "default_action_hold")]
     action_hold: u32,
+    #[serde(default = "default_supersample")]
+    supersample: u32,
     train: SplitSection,
     test: SplitSection,
 }
@@ -355,6 +357,9 @@ fn default_episodes_per_file() -> u32 {
 fn default_action_hold() -> u32 {
     1
 }
+fn default_supersample() -> u32 {
+    1
+}
 
 /// The two splits of the pipeline's `[collect]` section.
 pub fn from_pipeline(file: &PipelineFile) -> Result<Vec<Box<dyn Stage>>> {
@@ -372,6 +377,7 @@ pub fn from_pipeline(file: &PipelineFile) -> Result<Vec<Box<dyn Stage>>> {
             seed: s.seed,
             episodes_per_file: c.episodes_per_file,
             action_hold: c.action_hold,
+            supersample: c.supersample,
         };
         args.validate().with_context(|| format!("invalid [collect] / [collect.{split}] settings"))?;
         Ok(Box::new(Collect { name, split, args, shard: None }))

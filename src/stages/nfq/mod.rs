@@ -98,6 +98,19 @@ pub struct NfqReport {
     pub seconds: f64,
 }
 
+/// The samples per pixel of the collect a training read (`collect.supersample`; absent: 1),
+/// so that NFQ renders the frames its encoder was trained on.
+pub fn collect_supersample(record: &serde_json::Value) -> Result<usize> {
+    match &record["data_collect"]["supersample"] {
+        serde_json::Value::Null => Ok(1),
+        v => {
+            let k = v.as_u64().with_context(|| format!("expected a whole number of samples, found {v}"))?;
+            crate::data::sim::check_supersample(1, k as usize)?;
+            Ok(k as usize)
+        }
+    }
+}
+
 /// `pve nfq`: runs every (source, trial) on `workers` threads, each with its own renderer,
 /// and writes curves.parquet, curves.png, summary.md and q_networks.safetensors into `out`.
 pub fn nfq(
@@ -119,6 +132,7 @@ pub fn nfq(
     let record: serde_json::Value = serde_json::from_str(get("record")?).with_context(|| bad("record"))?;
     let camera = record["data_collect"]["camera"].as_str().with_context(|| bad("record.data_collect.camera"))?;
     let camera = task.camera(camera).with_context(|| bad("record.data_collect.camera"))?.to_string();
+    let supersample = collect_supersample(&record).with_context(|| bad("record.data_collect.supersample"))?;
     let random = Encoder::new(EncoderShape { ..trained.shape }, seed, DType::F32, &Device::Cpu)?;
     let cfg = cfg.clone().resolve(task);
     cfg.validate()?;
@@ -159,7 +173,7 @@ pub fn nfq(
         let handles: Vec<_> = (0..workers.clamp(1, jobs.len()))
             .map(|_| {
                 scope.spawn(|| -> Result<Trials> {
-                    let mut sim = Simulator::with_camera(task, &camera, trained.shape.image_size)?;
+                    let mut sim = Simulator::with_camera(task, &camera, trained.shape.image_size, supersample)?;
                     let mut done = Vec::new();
                     loop {
                         let j = next.fetch_add(1, Ordering::Relaxed);
