@@ -231,6 +231,11 @@ fn supersampled_frames_are_the_box_mean_of_a_larger_render_and_are_recorded() {
     collect::collect(&args, tmp.path(), &opts(2, None)).unwrap();
     let json = std::fs::read_to_string(tmp.path().join("dataset.json")).unwrap();
     assert!(json.contains("\"supersample\": 2"), "dataset.json must record supersample: {json}");
+    let mut sim = Simulator::with_camera(Task::Pendulum, "front", 24, 2).unwrap();
+    for ep in Dataset::open(tmp.path()).unwrap().read_all().unwrap() {
+        let direct = episode::record(&mut sim, args.seed, ep.id, 5, 24, 1).unwrap();
+        assert_eq!(direct, ep, "episode {}: the collect did not render with supersample 2", ep.id);
+    }
     for bad in [0, 9] {
         let err = CollectArgs { supersample: bad, ..args.clone() }.validate().unwrap_err().to_string();
         assert!(err.contains("supersample"), "supersample = {bad}: {err}");
