@@ -330,9 +330,9 @@ struct CollectSection {
     size: u32,
     #[serde(default = "default_episodes_per_file")]
     episodes_per_file: u32,
-    #[serde(default = "default_action_hold")]
+    #[serde(default = "one")]
     action_hold: u32,
-    #[serde(default = "default_supersample")]
+    #[serde(default = "one")]
     supersample: u32,
     train: SplitSection,
     test: SplitSection,
@@ -354,10 +354,8 @@ fn default_size() -> u32 {
 fn default_episodes_per_file() -> u32 {
     100
 }
-fn default_action_hold() -> u32 {
-    1
-}
-fn default_supersample() -> u32 {
+/// `action_hold` and `supersample`: one control step, one sample per pixel.
+fn one() -> u32 {
     1
 }
 
