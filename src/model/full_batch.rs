@@ -9,9 +9,10 @@
 //! gradient is dropped. The weights are laid out once per gradient: in column strips for the
 //! forward pass and transposed for the backward one.
 //!
-//! The blocks fall into at most [`PARTS`] partitions fixed by the row count, each summed into
-//! its own gradient in block order, and the partitions are summed in order: the bits do not
-//! depend on the thread count.
+//! The rows fall into at most [`PARTS`] partitions of whole [`GRAIN`]s, fixed by the row count;
+//! each partition is summed into its own gradient in row order, and the partitions are summed
+//! in order. The loss is summed grain by grain. So the bits depend neither on the thread count
+//! nor on the block size.
 
 use rayon::prelude::*;
 
@@ -19,8 +20,12 @@ use crate::kernels::dense::{Init, LANES, MR, Strided, tile};
 use crate::kernels::sigmoid::sigmoid;
 use crate::model::mlp::{Activation, Gradients, Mlp};
 
-/// Rows per block.
-pub const BLOCK: usize = 48;
+/// Rows per unit of a partition and of the loss's sums.
+pub const GRAIN: usize = 48;
+/// Rows per block (whole grains). Each block makes one pass over the weights and their
+/// gradient (256 KB each at 250 units, together more than a core's L2 cache holds), so the
+/// more rows a block has, the fewer such passes per row.
+pub const BLOCK: usize = 2 * GRAIN;
 /// The most partitions of a batch (a few per core, so that cores finish together).
 pub const PARTS: usize = 8;
 /// Columns per strip of a laid-out weight matrix (the widest tile).
@@ -77,16 +82,50 @@ fn product(rows: usize, a: &[f32], lda: usize, b: &Strips, c: &mut [f32], ldc: u
 }
 
 /// dW (k x n) (+)= A^T D over a block's `rows` rows, with A (rows x k, row stride lda) and D
-/// (rows x n, row stride n) read in place.
+/// (rows x n, row stride ldd) read in place.
 #[allow(clippy::too_many_arguments)]
-fn weight_gradient(rows: usize, a: &[f32], lda: usize, d: &[f32], k: usize, n: usize, dw: &mut [f32], init: Init) {
+fn weight_gradient(
+    rows: usize,
+    a: &[f32],
+    lda: usize,
+    (d, ldd): (&[f32], usize),
+    k: usize,
+    n: usize,
+    dw: &mut [f32],
+    init: Init,
+) {
     for j in (0..n).step_by(STRIP) {
         let w = STRIP.min(n - j);
         for i in (0..k).step_by(MR) {
+            // The next tile's rows of dW, which the blocks before have left in L3 by now: asked
+            // for while this tile runs, they are in L1 when it starts.
+            let (ni, nj) = if i + MR < k { (i + MR, j) } else { (0, j + STRIP) };
+            if nj < n {
+                for r in ni..(ni + MR).min(k) {
+                    prefetch(&dw[r * n + nj..]);
+                    if nj + LANES < n {
+                        prefetch(&dw[r * n + nj + LANES..]);
+                    }
+                }
+            }
             let a = Strided { data: &a[i..], rs: 1, cs: lda };
-            tile(MR.min(k - i), w / LANES, rows, a, &d[j..], n, &mut dw[i * n + j..], n, init);
+            tile(MR.min(k - i), w / LANES, rows, a, &d[j..], ldd, &mut dw[i * n + j..], n, init);
         }
     }
+}
+
+/// Asks for the cache line that holds `p[0]` (a hint: it changes no value).
+#[inline(always)]
+fn prefetch(p: &[f32]) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: a prefetch reads nothing into the program and cannot fault; the pointer is in
+    // bounds anyway.
+    unsafe {
+        use std::arch::x86_64::{_MM_HINT_T0, _mm_prefetch};
+        _mm_prefetch::<_MM_HINT_T0>(p.as_ptr().cast());
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = p;
 }
 
 /// One partition's buffers and its part of the gradient (padded shapes).
@@ -158,53 +197,68 @@ impl Layout {
         outs.resize_with(layers, Vec::new);
         dw.resize_with(layers, Vec::new);
         db.resize_with(layers, Vec::new);
+        // Row strides: the input's rows as they lie, every other buffer's `stride(width)`.
+        let ld = |l: usize| if l == 0 { self.widths[0] } else { stride(self.widths[l]) };
         for l in 0..layers {
-            let (k, n) = (self.widths[l], self.widths[l + 1]);
+            let (n, lda, ldc) = (self.widths[l + 1], ld(l), ld(l + 1));
             let (done, here) = outs.split_at_mut(l);
-            let input = if l == 0 { x } else { &done[l - 1][..rows * k] };
+            let input = if l == 0 { x } else { &done[l - 1][..rows * lda] };
             let z = &mut here[0];
-            z.resize(BLOCK * n, 0.0);
-            product(rows, input, k, &self.forward[l], z, n, Init::Row(&self.bias[l]));
+            z.resize(rows * ldc, 0.0);
+            product(rows, input, lda, &self.forward[l], z, ldc, Init::Row(&self.bias[l]));
             if l + 1 < layers {
-                sigmoid(&mut z[..rows * n]);
+                z.chunks_mut(ldc).take(rows).for_each(|row| sigmoid(&mut row[..n]));
             }
         }
 
         // The loss sees the real outputs only; its gradient goes back into the padded width.
-        let n_out = self.widths[layers];
+        let (n_out, ld_out) = (self.widths[layers], ld(layers));
         pred.clear();
         dpred.clear();
         for r in 0..rows {
-            pred.extend_from_slice(&outs[layers - 1][r * n_out..][..out_width]);
+            pred.extend_from_slice(&outs[layers - 1][r * ld_out..][..out_width]);
         }
         dpred.resize(rows * out_width, 0.0);
-        *total += loss(first, pred, dpred);
-        delta.resize(rows * n_out, 0.0);
-        for (d, g) in delta[..rows * n_out].chunks_mut(n_out).zip(dpred.chunks(out_width)) {
+        for g in (0..rows).step_by(GRAIN) {
+            let span = g * out_width..(g + GRAIN).min(rows) * out_width;
+            *total += loss(first + g, &pred[span.clone()], &mut dpred[span]);
+        }
+        delta.resize(rows * ld_out, 0.0);
+        for (d, g) in delta.chunks_mut(ld_out).zip(dpred.chunks(out_width)) {
             d[..out_width].copy_from_slice(g);
-            d[out_width..].fill(0.0);
+            d[out_width..n_out].fill(0.0);
         }
 
         for l in (0..layers).rev() {
-            let (k, n) = (self.widths[l], self.widths[l + 1]);
-            let input = if l == 0 { x } else { &outs[l - 1][..rows * k] };
+            let (k, n, lda, ldd) = (self.widths[l], self.widths[l + 1], ld(l), ld(l + 1));
+            let input = if l == 0 { x } else { &outs[l - 1][..rows * lda] };
             let fan_in = self.forward[l].k;
             dw[l].resize(fan_in * n, 0.0);
-            weight_gradient(rows, input, k, delta, fan_in, n, &mut dw[l], init);
-            bias_gradient(&delta[..rows * n], n, &mut db[l], init);
+            weight_gradient(rows, input, lda, (delta, ldd), fan_in, n, &mut dw[l], init);
+            bias_gradient(&delta[..rows * ldd], ldd, n, &mut db[l], init);
             if l > 0 {
-                // Every element is written (the product starts from zero).
-                below.resize(rows * k, 0.0);
-                product(rows, delta, n, &self.backward[l], below, k, Init::Zero);
-                sigmoid_backward(&mut below[..rows * k], input);
+                // Every element of the real width is written (the product starts from zero).
+                below.resize(rows * lda, 0.0);
+                product(rows, delta, ldd, &self.backward[l], below, lda, Init::Zero);
+                for (g, a) in below.chunks_mut(lda).zip(input.chunks(lda)).take(rows) {
+                    sigmoid_backward(&mut g[..k], &a[..k]);
+                }
                 std::mem::swap(delta, below);
             }
         }
     }
 }
 
-/// db (+)= the column sums of `delta` (rows of width n), row by row.
-fn bias_gradient(delta: &[f32], n: usize, db: &mut Vec<f32>, init: Init) {
+/// The row stride of a block's buffers for a layer `width` floats wide: one vector more. At
+/// 256 floats (1 KB) apart, the rows that the weight gradient reads down each column fall into
+/// 4 of the L1 cache's 64 sets and evict each other; 272 floats apart, a block's rows spread
+/// over every set.
+fn stride(width: usize) -> usize {
+    width + LANES
+}
+
+/// db (+)= the column sums of `delta`'s first n columns (rows `ld` apart), row by row.
+fn bias_gradient(delta: &[f32], ld: usize, n: usize, db: &mut Vec<f32>, init: Init) {
     db.resize(n, 0.0);
     if let Init::Zero = init {
         db.fill(0.0);
@@ -212,31 +266,31 @@ fn bias_gradient(delta: &[f32], n: usize, db: &mut Vec<f32>, init: Init) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx512f") {
         // SAFETY: the CPU has AVX-512F (checked just above).
-        return unsafe { column_sums_avx512(delta, n, db) };
+        return unsafe { column_sums_avx512(delta, ld, db) };
     }
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         // SAFETY: the CPU has AVX2 (checked just above).
-        return unsafe { column_sums_avx2(delta, n, db) };
+        return unsafe { column_sums_avx2(delta, ld, db) };
     }
-    column_sums(delta, n, db)
+    column_sums(delta, ld, db)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn column_sums_avx2(delta: &[f32], n: usize, db: &mut [f32]) {
-    column_sums(delta, n, db)
+unsafe fn column_sums_avx2(delta: &[f32], ld: usize, db: &mut [f32]) {
+    column_sums(delta, ld, db)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn column_sums_avx512(delta: &[f32], n: usize, db: &mut [f32]) {
-    column_sums(delta, n, db)
+unsafe fn column_sums_avx512(delta: &[f32], ld: usize, db: &mut [f32]) {
+    column_sums(delta, ld, db)
 }
 
 #[inline(always)]
-fn column_sums(delta: &[f32], n: usize, db: &mut [f32]) {
-    for row in delta.chunks(n) {
+fn column_sums(delta: &[f32], ld: usize, db: &mut [f32]) {
+    for row in delta.chunks(ld) {
         db.iter_mut().zip(row).for_each(|(s, v)| *s += v);
     }
 }
@@ -289,24 +343,37 @@ impl FullBatch {
         n: usize,
         loss: impl Fn(usize, &[f32], &mut [f32]) -> f32 + Sync,
     ) -> (f32, &'s Gradients) {
+        self.gradient_in_blocks(BLOCK, net, x, n, loss)
+    }
+
+    /// [`FullBatch::gradient`] in blocks of `block` rows (whole grains).
+    fn gradient_in_blocks<'s>(
+        &'s mut self,
+        block: usize,
+        net: &Mlp,
+        x: &[f32],
+        n: usize,
+        loss: impl Fn(usize, &[f32], &mut [f32]) -> f32 + Sync,
+    ) -> (f32, &'s Gradients) {
         assert!(n >= 1, "a gradient needs at least one row");
+        assert!(block >= GRAIN && block % GRAIN == 0, "a block is whole grains: {block}");
         assert!(net.sizes.iter().all(|&s| s >= 1), "every layer needs a unit: {:?}", net.sizes);
         assert_eq!(net.activation, Activation::Sigmoid, "the fused gradient is the sigmoid network's");
         let d_in = net.sizes[0];
         assert_eq!(x.len(), n * d_in);
         let FullBatch { layout, parts, total } = self;
         layout.lay_out(net);
-        let blocks = n.div_ceil(BLOCK);
-        let count = PARTS.min(blocks);
+        let grains = n.div_ceil(GRAIN);
+        let count = PARTS.min(grains);
         parts.resize_with(count, Part::default);
         let out_width = *net.sizes.last().unwrap();
         let layout = &*layout;
         parts[..count].par_iter_mut().enumerate().for_each(|(p, part)| {
-            let (from, to) = (p * blocks / count, (p + 1) * blocks / count);
+            let (from, to) = (p * grains / count * GRAIN, ((p + 1) * grains / count * GRAIN).min(n));
             part.loss = 0.0;
-            for b in from..to {
-                let (first, rows) = (b * BLOCK, BLOCK.min(n - b * BLOCK));
-                let init = if b == from { Init::Zero } else { Init::Accumulate };
+            for first in (from..to).step_by(block) {
+                let rows = block.min(to - first);
+                let init = if first == from { Init::Zero } else { Init::Accumulate };
                 layout.block(part, &x[first * d_in..][..rows * d_in], first, rows, out_width, init, &loss);
             }
         });
@@ -389,6 +456,22 @@ mod tests {
                 assert!(scale > 0.0 && worst <= 1e-4 * scale, "{sizes:?}, slice {i}: off by {worst} of {scale}");
             }
         }
+    }
+
+    /// The same bits in blocks of one grain as in blocks of two or three.
+    #[test]
+    fn bits_do_not_depend_on_the_block_size() {
+        let net = network(&[6, 40, 40, 3], 5);
+        let n = 1000;
+        let x = inputs(n, 6);
+        let bits = |block: usize| {
+            let mut fused = FullBatch::default();
+            let (loss, g) = fused.gradient_in_blocks(block, &net, &x, n, |first, p, g| masked(first, p, g, 3, n));
+            (loss.to_bits(), g.slices().into_iter().flatten().map(|v| v.to_bits()).collect::<Vec<_>>())
+        };
+        let one = bits(GRAIN);
+        assert_eq!(bits(2 * GRAIN), one);
+        assert_eq!(bits(3 * GRAIN), one);
     }
 
     /// The same bits on 1 thread and on 3, and from a reused set of buffers.
