@@ -22,9 +22,10 @@ use crate::model::mlp::{Activation, Gradients, Mlp};
 
 /// Rows per unit of a partition and of the loss's sums.
 pub const GRAIN: usize = 48;
-/// Rows per block (whole grains). Each block makes one pass over the weights and their
-/// gradient (256 KB each at 250 units, together more than a core's L2 cache holds), so the
-/// more rows a block has, the fewer such passes per row.
+/// Rows per block (whole grains). Each block makes one pass over the weights (laid out twice)
+/// and their gradient, 256 KB each at 250 units and together more than a core's L2 cache
+/// holds, so the more rows a block has, the fewer such passes per row; but its activations
+/// (four buffers of 96 rows x 272 floats here) must stay in L2 too.
 pub const BLOCK: usize = 2 * GRAIN;
 /// The most partitions of a batch (a few per core, so that cores finish together).
 pub const PARTS: usize = 8;
@@ -97,14 +98,15 @@ fn weight_gradient(
     for j in (0..n).step_by(STRIP) {
         let w = STRIP.min(n - j);
         for i in (0..k).step_by(MR) {
-            // The next tile's rows of dW, which the blocks before have left in L3 by now: asked
-            // for while this tile runs, they are in L1 when it starts.
+            // The next tile's rows of dW, which the block before has mostly pushed out to L3:
+            // asked for while this tile runs, they are in L1 when the next one starts.
             let (ni, nj) = if i + MR < k { (i + MR, j) } else { (0, j + STRIP) };
             if nj < n {
+                let nw = STRIP.min(n - nj);
                 for r in ni..(ni + MR).min(k) {
-                    prefetch(&dw[r * n + nj..]);
-                    if nj + LANES < n {
-                        prefetch(&dw[r * n + nj + LANES..]);
+                    // Every line the row's nw columns touch, aligned or not.
+                    for c in (0..nw).step_by(LANES).chain([nw - 1]) {
+                        prefetch(&dw[r * n + nj + c..]);
                     }
                 }
             }
@@ -237,7 +239,7 @@ impl Layout {
             weight_gradient(rows, input, lda, (delta, ldd), fan_in, n, &mut dw[l], init);
             bias_gradient(&delta[..rows * ldd], ldd, n, &mut db[l], init);
             if l > 0 {
-                // Every element of the real width is written (the product starts from zero).
+                // Every element of the padded width is written (the product starts from zero).
                 below.resize(rows * lda, 0.0);
                 product(rows, delta, ldd, &self.backward[l], below, lda, Init::Zero);
                 for (g, a) in below.chunks_mut(lda).zip(input.chunks(lda)).take(rows) {
@@ -249,12 +251,13 @@ impl Layout {
     }
 }
 
-/// The row stride of a block's buffers for a layer `width` floats wide: one vector more. At
-/// 256 floats (1 KB) apart, the rows that the weight gradient reads down each column fall into
-/// 4 of the L1 cache's 64 sets and evict each other; 272 floats apart, a block's rows spread
+/// The row stride of a block's buffers for a layer `width` floats wide (whole vectors): an odd
+/// number of vectors, each one 64-byte cache line. The weight gradient reads a block's rows
+/// down each column; at 256 floats (1 KB) apart they fall into 4 of the L1 cache's 64 sets and
+/// evict each other, at an odd number of lines apart (272 floats for 250 units) they spread
 /// over every set.
 fn stride(width: usize) -> usize {
-    width + LANES
+    ((width / LANES) | 1) * LANES
 }
 
 /// db (+)= the column sums of `delta`'s first n columns (rows `ld` apart), row by row.
@@ -437,7 +440,7 @@ mod tests {
     /// widths that are not whole vectors and row counts that leave part blocks and partitions.
     #[test]
     fn matches_the_dense_mlps_gradient() {
-        for (sizes, n) in [(vec![3, 20, 37, 2], 5), (vec![10, 250, 250, 3], 700), (vec![4, 16, 1], 97)] {
+        for (sizes, n) in [(vec![3, 20, 37, 2], 5), (vec![10, 250, 250, 3], 2000), (vec![4, 16, 1], 97)] {
             let net = network(&sizes, 7);
             let d_out = *sizes.last().unwrap();
             let x = inputs(n, sizes[0]);
