@@ -111,6 +111,8 @@ enum Command {
         #[arg(long)]
         encoded: PathBuf,
         /// Output directory for curves.parquet, curves.png, summary.md, q_networks.safetensors.
+        /// Until they are written, finished trials are kept beside it (.OUT.partial/trials), and
+        /// the same command after an interruption runs only the trials that had not finished.
         #[arg(long)]
         out: PathBuf,
         /// A TOML file of NFQ settings (the keys of a pipeline's [nfq] section).
@@ -478,7 +480,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Nfq { model, encoded, out, config, workers } => {
             let stage = Nfq { cfg: read_toml(config.as_deref())? };
-            one_stage(&stage, out, &[("train", model), ("encode", encoded)], workers, Resume::Never, None)
+            one_stage(&stage, out, &[("train", model), ("encode", encoded)], workers, Resume::Auto, None)
         }
         Command::Viz { model, encoded, test, nfq, out, episode, name } => {
             let mut inputs = vec![("train", model), ("encode", encoded), ("collect_test", test)];

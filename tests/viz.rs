@@ -195,7 +195,7 @@ fn smoke_pipeline_writes_nfq_curves_and_a_verified_recording() {
 }
 
 #[test]
-fn nfq_and_viz_reproduce_their_results_and_name_bad_inputs() {
+fn nfq_and_viz_reproduce_their_results_resume_and_name_bad_inputs() {
     let (_a, first) = smoke();
     let (_b, second) = smoke();
     for f in ["nfq/q_networks.safetensors", "viz/pca.json", "train/snapshots.parquet"] {
@@ -205,6 +205,34 @@ fn nfq_and_viz_reproduce_their_results_and_name_bad_inputs() {
         pve::stages::nfq::read_curves(&d.join("nfq/curves.parquet")).unwrap().iter().map(|r| r.result.ret).collect()
     };
     assert_eq!(returns(&first), returns(&second));
+
+    // An nfq run stopped after its first trial keeps that trial; run again, it runs only the
+    // others and writes the uninterrupted run's bytes. A trial kept under other settings is
+    // run again.
+    use pve::stages::nfq::{algorithm::NfqConfig, nfq, nfq_with};
+    let p = pve::pipeline::Pipeline::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/smoke.toml")).unwrap();
+    let cfg: NfqConfig = serde_json::from_value(p.stage("nfq").unwrap().config()).unwrap();
+    assert!(cfg.sources.len() * cfg.trials >= 2);
+    let (model, encoded) = (first.join("train"), first.join("encode"));
+    let stop = |_: &str, _: usize| -> anyhow::Result<()> { anyhow::bail!("stopped by the test") };
+    let same = |dir: &Path| {
+        for f in ["q_networks.safetensors", "epochs.parquet", "optimal.parquet"] {
+            assert_eq!(std::fs::read(first.join("nfq").join(f)).unwrap(), std::fs::read(dir.join(f)).unwrap(), "{f}");
+        }
+        assert_eq!(returns(dir.parent().unwrap()), returns(&first));
+        assert!(!dir.join("trials").exists(), "the kept trials outlived the run");
+    };
+    let other = NfqConfig { epsilon: cfg.epsilon / 2.0, ..cfg.clone() };
+    for (stopped_with, resumed) in [(&cfg, 1), (&other, 0)] {
+        let tmp = tempfile::tempdir().unwrap();
+        let work = tmp.path().join("nfq");
+        let err = nfq_with(&model, &encoded, &work, stopped_with, 1, false, &stop).err().expect("the run stopped");
+        assert!(format!("{err:#}").contains("stopped by the test"), "{err:#}");
+        assert_eq!(std::fs::read_dir(work.join("trials")).unwrap().count(), 1);
+        let r = nfq(&model, &encoded, &work, &cfg, 1, false).unwrap();
+        assert_eq!(r.resumed, resumed);
+        same(&work);
+    }
 
     // Bad input: clear errors naming what is missing, and no output left behind.
     let tmp = tempfile::tempdir().unwrap();

@@ -23,7 +23,7 @@ use crate::data::task::Task;
 use crate::model::encoder::{Encoder, EncoderShape};
 use crate::stage::{Ctx, PipelineFile, Stage, Summary};
 use crate::stages::encode;
-use algorithm::{EpochResult, NfqConfig};
+use algorithm::NfqConfig;
 use curves::{plot_curves, report_markdown, summarise, write_curves, write_epochs, write_optimal};
 use optimal::Reference;
 use polars::prelude::{col, lit};
@@ -33,6 +33,7 @@ pub mod algorithm;
 pub mod curves;
 pub mod env;
 pub mod optimal;
+pub mod trials;
 
 pub use curves::{CURVES, CURVES_PNG, CurveRow, EPOCHS, OPTIMAL, QNETS, SUMMARY, SourceSummary, read_curves};
 pub use env::{TaskEnv, View};
@@ -96,6 +97,8 @@ pub struct NfqReport {
     pub summary: Vec<SourceSummary>,
     pub markdown: String,
     pub seconds: f64,
+    /// Trials taken from an interrupted run's work directory instead of run again.
+    pub resumed: usize,
 }
 
 /// The samples per pixel of the collect a training read (`collect.supersample`; absent: 1),
@@ -113,6 +116,8 @@ pub fn collect_supersample(record: &serde_json::Value) -> Result<usize> {
 
 /// `pve nfq`: runs every (source, trial) on `workers` threads, each with its own renderer,
 /// and writes curves.parquet, curves.png, summary.md and q_networks.safetensors into `out`.
+/// Each finished trial is kept in `out`/trials until then ([`trials`]), and a trial found
+/// there from an interrupted run on the same settings, inputs and code is not run again.
 pub fn nfq(
     model_dir: &Path,
     encode_dir: &Path,
@@ -120,6 +125,20 @@ pub fn nfq(
     cfg: &NfqConfig,
     workers: usize,
     progress: bool,
+) -> Result<NfqReport> {
+    nfq_with(model_dir, encode_dir, out, cfg, workers, progress, &|_, _| Ok(()))
+}
+
+/// [`nfq`], calling `after_trial(source, trial)` once each trial that ran is kept; an error
+/// from it stops the run as a failing trial does (the kept trials stay).
+pub fn nfq_with(
+    model_dir: &Path,
+    encode_dir: &Path,
+    out: &Path,
+    cfg: &NfqConfig,
+    workers: usize,
+    progress: bool,
+    after_trial: &(dyn Fn(&str, usize) -> Result<()> + Sync),
 ) -> Result<NfqReport> {
     let start = Instant::now();
     let model_path = model_dir.join(crate::stages::train::outputs::MODEL);
@@ -142,6 +161,22 @@ pub fn nfq(
         let (mean, std) = source_stats(encode_dir, s, task, &model_hash, trained.shape.state_dim)?;
         stats.insert(s.clone(), (mean, scale(std, &cfg.input_scaling)));
     }
+    // What a trial's result depends on besides its source and seed: the trial count, the
+    // sources, the base seed and the optimal reference's search do not change it.
+    let mut settings = serde_json::to_value(&cfg)?;
+    for k in ["seed", "trials", "sources", "optimal_width", "optimal_cell"] {
+        settings.as_object_mut().expect("a config is a table").remove(k);
+    }
+    let identity = serde_json::json!({
+        "settings": settings,
+        "model_sha256": model_hash,
+        "standardisation": stats.iter().collect::<std::collections::BTreeMap<_, _>>(),
+        "camera": camera,
+        "supersample": supersample,
+        "code": crate::pipeline::code_hash::of(module_path!()),
+        "versions": crate::versions(),
+    });
+    let resumed = AtomicUsize::new(0);
     let jobs: Vec<(String, usize)> =
         cfg.sources.iter().flat_map(|s| (0..cfg.trials).map(move |t| (s.clone(), t))).collect();
     let bar = if progress {
@@ -158,7 +193,7 @@ pub fn nfq(
     let next = AtomicUsize::new(0);
     let (decisions, repeat) = cfg.decisions(task);
     let width = cfg.optimal_width.unwrap_or(task.optimal_width());
-    type Trials = Vec<(usize, algorithm::QNet, Vec<EpochResult>)>;
+    type Trials = Vec<(usize, trials::Trial)>;
     let (reference, results): (Result<Option<Reference>>, Vec<Result<Trials>>) = std::thread::scope(|scope| {
         // The optimal reference searches beside the trials (one core's work for seconds).
         let reference = scope.spawn(|| -> Result<Option<Reference>> {
@@ -178,21 +213,31 @@ pub fn nfq(
                     loop {
                         let j = next.fetch_add(1, Ordering::Relaxed);
                         let Some((source, trial)) = jobs.get(j) else { return Ok(done) };
+                        let seed = cfg.seed + *trial as u64;
+                        let (file, key) = (trials::path(out, source, seed), trials::key(&identity, source, seed));
+                        if let Some(kept) = trials::load(&file, &key, cfg.epochs) {
+                            bar.inc(cfg.epochs as u64);
+                            resumed.fetch_add(1, Ordering::Relaxed);
+                            done.push((j, kept));
+                            continue;
+                        }
                         let view = match source.as_str() {
                             "trained" => View::Encoder { enc: &trained, alpha },
                             "random" => View::Encoder { enc: &random, alpha },
                             _ => View::TrueState,
                         };
                         let mut env = TaskEnv::new(&mut sim, view, &cfg, stats[source].clone());
-                        let r = algorithm::run_trial(&mut env, &cfg, cfg.seed + *trial as u64, &mut |_| bar.inc(1));
-                        let (q, r) = match r {
-                            Ok(x) => x,
+                        let finished = algorithm::run_trial(&mut env, &cfg, seed, &mut |_| bar.inc(1))
+                            .and_then(|(q, r)| Ok((q.tensors()?, r)))
+                            .and_then(|t| trials::save(&file, &key, &t).map(|_| t))
+                            .and_then(|t| after_trial(source, *trial).map(|_| t));
+                        match finished {
+                            Ok(t) => done.push((j, t)),
                             Err(e) => {
                                 next.store(jobs.len(), Ordering::Relaxed); // the other workers stop too
                                 return Err(e.context(format!("nfq trial {trial} on {source} states")));
                             }
-                        };
-                        done.push((j, q, r));
+                        }
                     }
                 })
             })
@@ -202,17 +247,17 @@ pub fn nfq(
     });
     let reference = reference?;
     bar.finish_and_clear();
-    let mut by_job: Vec<Option<(algorithm::QNet, Vec<EpochResult>)>> = (0..jobs.len()).map(|_| None).collect();
+    let mut by_job: Vec<Option<trials::Trial>> = (0..jobs.len()).map(|_| None).collect();
     for r in results {
-        for (j, q, res) in r? {
-            by_job[j] = Some((q, res));
+        for (j, t) in r? {
+            by_job[j] = Some(t);
         }
     }
     let mut rows = Vec::new();
     let mut qnets = HashMap::new();
     for ((source, trial), done) in jobs.iter().zip(by_job) {
-        let (q, res) = done.context("an nfq job did not run")?;
-        for (name, t) in q.tensors()? {
+        let (tensors, res) = done.context("an nfq job did not run")?;
+        for (name, t) in tensors {
             qnets.insert(format!("{source}/trial{trial}/{name}"), t);
         }
         rows.extend(res.into_iter().map(|result| CurveRow { source: source.clone(), trial: *trial, result }));
@@ -243,7 +288,12 @@ pub fn nfq(
     let title = format!("NFQ on {task} ({camera} camera)");
     plot_curves(&out.join(CURVES_PNG), &title, &rows, &cfg, reference.as_ref().map(|r| r.ret))?;
     crate::io::atomic::write_bytes(&out.join(SUMMARY), &markdown)?;
-    Ok(NfqReport { rows, summary, markdown, seconds: start.elapsed().as_secs_f64() })
+    let kept = out.join(trials::TRIALS);
+    if kept.exists() {
+        std::fs::remove_dir_all(&kept).with_context(|| format!("cannot remove {}", kept.display()))?;
+    }
+    let resumed = resumed.into_inner();
+    Ok(NfqReport { rows, summary, markdown, seconds: start.elapsed().as_secs_f64(), resumed })
 }
 
 // ---------------------------------------------------------------------------------------
@@ -297,10 +347,21 @@ impl Stage for Nfq {
     fn fingerprint_skips(&self) -> &'static [&'static str] {
         &[CURVES, SUMMARY, CURVES_PNG]
     }
+    /// An interrupted run's finished trials are kept in its work directory.
+    fn can_resume(&self, ctx: &Ctx) -> bool {
+        ctx.out.join(trials::TRIALS).is_dir()
+    }
     fn run(&self, ctx: &Ctx) -> Result<Summary> {
         let r = nfq(ctx.input("train")?, ctx.input("encode")?, &ctx.out, &self.cfg, ctx.workers, ctx.progress)?;
+        let resumed = match r.resumed {
+            0 => String::new(),
+            1 => ", 1 trial resumed".into(),
+            n => format!(", {n} trials resumed"),
+        };
         let line = r.summary.iter().map(|s| format!("{} {:.1}", s.source, s.final_mean)).collect::<Vec<_>>().join(", ")
-            + " (final greedy return)";
+            + " (final greedy return"
+            + &resumed
+            + ")";
         Ok(Summary { line, report: Some(r.markdown) })
     }
 }
