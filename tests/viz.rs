@@ -206,32 +206,49 @@ fn nfq_and_viz_reproduce_their_results_resume_and_name_bad_inputs() {
     };
     assert_eq!(returns(&first), returns(&second));
 
-    // An nfq run stopped after its first trial keeps that trial; run again, it runs only the
-    // others and writes the uninterrupted run's bytes. A trial kept under other settings is
-    // run again.
-    use pve::stages::nfq::{algorithm::NfqConfig, nfq, nfq_with};
+    // An nfq run stopped after its first trial keeps that trial; run again as a stage, it
+    // runs only the others and writes the uninterrupted run's files and bytes, whatever else
+    // the stopped run left in its work directory. A trial kept under other settings is run
+    // again.
+    use pve::stage::{Ctx, Existing, Resume, commit, work_dir};
+    use pve::stages::nfq::{Nfq, algorithm::NfqConfig, nfq_with};
     let p = pve::pipeline::Pipeline::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/smoke.toml")).unwrap();
     let cfg: NfqConfig = serde_json::from_value(p.stage("nfq").unwrap().config()).unwrap();
     assert!(cfg.sources.len() * cfg.trials >= 2);
     let (model, encoded) = (first.join("train"), first.join("encode"));
     let stop = |_: &str, _: usize| -> anyhow::Result<()> { anyhow::bail!("stopped by the test") };
-    let same = |dir: &Path| {
-        for f in ["q_networks.safetensors", "epochs.parquet", "optimal.parquet"] {
-            assert_eq!(std::fs::read(first.join("nfq").join(f)).unwrap(), std::fs::read(dir.join(f)).unwrap(), "{f}");
-        }
-        assert_eq!(returns(dir.parent().unwrap()), returns(&first));
-        assert!(!dir.join("trials").exists(), "the kept trials outlived the run");
+    let names = |dir: &Path| -> BTreeSet<String> {
+        std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect()
     };
     let other = NfqConfig { epsilon: cfg.epsilon / 2.0, ..cfg.clone() };
-    for (stopped_with, resumed) in [(&cfg, 1), (&other, 0)] {
+    for (stopped_with, resumed) in [(&cfg, true), (&other, false)] {
         let tmp = tempfile::tempdir().unwrap();
-        let work = tmp.path().join("nfq");
+        let out = tmp.path().join("nfq");
+        let work = work_dir(&out);
         let err = nfq_with(&model, &encoded, &work, stopped_with, 1, false, &stop).err().expect("the run stopped");
         assert!(format!("{err:#}").contains("stopped by the test"), "{err:#}");
         assert_eq!(std::fs::read_dir(work.join("trials")).unwrap().count(), 1);
-        let r = nfq(&model, &encoded, &work, &cfg, 1, false).unwrap();
-        assert_eq!(r.resumed, resumed);
-        same(&work);
+        std::fs::write(work.join(".q_networks.safetensors.tmp-1-0"), "left by a kill").unwrap();
+        std::fs::write(work.join("optimal.parquet"), "left by a failed run").unwrap();
+        let ctx = Ctx {
+            inputs: [("train".to_string(), model.clone()), ("encode".to_string(), encoded.clone())].into(),
+            fingerprints: Default::default(),
+            out: out.clone(),
+            experiment: "smoke".into(),
+            resume: false,
+            progress: false,
+            workers: 1,
+            variants: Vec::new(),
+        };
+        let summary = commit(&Nfq { cfg: cfg.clone() }, ctx, Existing::Refuse, Resume::Auto).unwrap();
+        assert_eq!(summary.line.contains("1 trial resumed"), resumed, "{}", summary.line);
+        assert_eq!(summary.line.contains("resumed"), resumed, "{}", summary.line);
+        assert!(!work.exists());
+        assert_eq!(names(&out), names(&first.join("nfq")));
+        for f in ["q_networks.safetensors", "epochs.parquet", "optimal.parquet"] {
+            assert_eq!(std::fs::read(first.join("nfq").join(f)).unwrap(), std::fs::read(out.join(f)).unwrap(), "{f}");
+        }
+        assert_eq!(returns(tmp.path()), returns(&first));
     }
 
     // Bad input: clear errors naming what is missing, and no output left behind.

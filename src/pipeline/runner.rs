@@ -303,7 +303,7 @@ impl Runner {
         let out = self.output_dir(&run.id);
         let ctx = self.ctx(run, out, opts)?;
         // An interrupted training resumes from its checkpoint when config, code and inputs are
-        // the same (and the stage is not forced).
+        // the same, an interrupted nfq from its finished trials (unless the stage is forced).
         let resume = if forced { Resume::Never } else { Resume::Auto };
         let fingerprints = ctx.fingerprints.clone();
         let summary = stage::commit(run.stage.as_ref(), ctx, Existing::Replace, resume)?;

@@ -352,6 +352,15 @@ impl Stage for Nfq {
         ctx.out.join(trials::TRIALS).is_dir()
     }
     fn run(&self, ctx: &Ctx) -> Result<Summary> {
+        // A continued work directory keeps only its trials: whatever else an interrupted run
+        // left (an output written before it stopped, a temporary file) must not reach `out`.
+        for entry in std::fs::read_dir(&ctx.out).with_context(|| format!("cannot read {}", ctx.out.display()))? {
+            let path = entry?.path();
+            if path.file_name() != Some(std::ffi::OsStr::new(trials::TRIALS)) {
+                let removed = if path.is_dir() { std::fs::remove_dir_all(&path) } else { std::fs::remove_file(&path) };
+                removed.with_context(|| format!("cannot remove {}", path.display()))?;
+            }
+        }
         let r = nfq(ctx.input("train")?, ctx.input("encode")?, &ctx.out, &self.cfg, ctx.workers, ctx.progress)?;
         let resumed = match r.resumed {
             0 => String::new(),

@@ -25,10 +25,29 @@ pub fn path(dir: &Path, source: &str, seed: u64) -> PathBuf {
 }
 
 /// The hash that names what a trial's result depends on; `identity` is everything else than
-/// the source and seed (settings, model, standardisation, code, versions).
+/// the source and seed (settings, model, standardisation, code, versions). The kernels'
+/// instruction set is in it too: the fit's sums differ in their last bits between them, so
+/// a run resumed on another kind of CPU runs its trials again.
 pub fn key(identity: &serde_json::Value, source: &str, seed: u64) -> String {
-    let id = serde_json::json!({ "identity": identity, "source": source, "seed": seed });
+    let id = serde_json::json!({ "identity": identity, "source": source, "seed": seed, "isa": isa() });
     format!("{:x}", Sha256::digest(id.to_string()))
+}
+
+/// The widest vector instructions the dense kernels dispatch to on this CPU.
+fn isa() -> &'static str {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            return "avx512f";
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            return "avx2+fma";
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            return "avx2";
+        }
+    }
+    "scalar"
 }
 
 /// The epoch results as an f64 table, a row per epoch: exact, unlike decimal text.
