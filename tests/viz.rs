@@ -211,7 +211,7 @@ fn nfq_and_viz_reproduce_their_results_resume_and_name_bad_inputs() {
     // the stopped run left in its work directory. A trial kept under other settings is run
     // again.
     use pve::stage::{Ctx, Existing, Resume, commit, work_dir};
-    use pve::stages::nfq::{Nfq, algorithm::NfqConfig, nfq_with};
+    use pve::stages::nfq::{Nfq, algorithm::NfqConfig, nfq};
     let p = pve::pipeline::Pipeline::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/smoke.toml")).unwrap();
     let cfg: NfqConfig = serde_json::from_value(p.stage("nfq").unwrap().config()).unwrap();
     assert!(cfg.sources.len() * cfg.trials >= 2);
@@ -225,7 +225,7 @@ fn nfq_and_viz_reproduce_their_results_resume_and_name_bad_inputs() {
         let tmp = tempfile::tempdir().unwrap();
         let out = tmp.path().join("nfq");
         let work = work_dir(&out);
-        let err = nfq_with(&model, &encoded, &work, stopped_with, 1, false, &stop).err().expect("the run stopped");
+        let err = nfq(&model, &encoded, &work, stopped_with, 1, false, &stop).err().expect("the run stopped");
         assert!(format!("{err:#}").contains("stopped by the test"), "{err:#}");
         assert_eq!(std::fs::read_dir(work.join("trials")).unwrap().count(), 1);
         std::fs::write(work.join(".q_networks.safetensors.tmp-1-0"), "left by a kill").unwrap();

@@ -118,20 +118,9 @@ pub fn collect_supersample(record: &serde_json::Value) -> Result<usize> {
 /// and writes curves.parquet, curves.png, summary.md and q_networks.safetensors into `out`.
 /// Each finished trial is kept in `out`/trials until then ([`trials`]), and a trial found
 /// there from an interrupted run on the same settings, inputs and code is not run again.
+/// `after_trial(source, trial)` is called once each trial that ran is kept; an error from it
+/// stops the run as a failing trial does (the kept trials stay).
 pub fn nfq(
-    model_dir: &Path,
-    encode_dir: &Path,
-    out: &Path,
-    cfg: &NfqConfig,
-    workers: usize,
-    progress: bool,
-) -> Result<NfqReport> {
-    nfq_with(model_dir, encode_dir, out, cfg, workers, progress, &|_, _| Ok(()))
-}
-
-/// [`nfq`], calling `after_trial(source, trial)` once each trial that ran is kept; an error
-/// from it stops the run as a failing trial does (the kept trials stay).
-pub fn nfq_with(
     model_dir: &Path,
     encode_dir: &Path,
     out: &Path,
@@ -361,7 +350,8 @@ impl Stage for Nfq {
                 removed.with_context(|| format!("cannot remove {}", path.display()))?;
             }
         }
-        let r = nfq(ctx.input("train")?, ctx.input("encode")?, &ctx.out, &self.cfg, ctx.workers, ctx.progress)?;
+        let (train, encode) = (ctx.input("train")?, ctx.input("encode")?);
+        let r = nfq(train, encode, &ctx.out, &self.cfg, ctx.workers, ctx.progress, &|_, _| Ok(()))?;
         let resumed = match r.resumed {
             0 => String::new(),
             1 => ", 1 trial resumed".into(),
