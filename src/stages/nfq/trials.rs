@@ -92,7 +92,5 @@ pub fn load(path: &Path, key: &str, epochs: usize) -> Option<Trial> {
             fit_seconds: r[6],
         })
         .collect();
-    let mut named: Vec<(String, Tensor)> = tensors.into_iter().collect();
-    named.sort_by(|a, b| a.0.cmp(&b.0));
-    Some((named, results))
+    Some((tensors.into_iter().collect(), results))
 }
