@@ -305,6 +305,58 @@ fn the_control_state_is_position_and_alpha_times_the_last_step() {
     }
 }
 
+/// The `two_frames` state is the true positions where an encoder's frames are taken and their
+/// change since the frame before: [p(t); p(t) - p(t-1)], t-1 one control step back whatever
+/// the action repeat; at the control start the change is 0, from a random start it is over
+/// the one step taken with action 0 (as an encoder sees it). Checked against a simulator
+/// stepped by hand.
+#[test]
+fn the_two_frames_state_is_true_positions_and_their_last_change() {
+    use pve::data::sim::Simulator;
+    use pve::stages::nfq::{TaskEnv, View};
+    use rand::SeedableRng;
+    let task = Task::Cartpole;
+    let positions =
+        |sim: &Simulator| -> Vec<f32> { task.targets(sim.qpos(), sim.qvel())[..3].iter().map(|&v| v as f32).collect() };
+    let expect = |now: &[f32], before: &[f32]| -> Vec<f32> {
+        now.iter().copied().chain(now.iter().zip(before).map(|(a, b)| a - b)).collect()
+    };
+    let close = |a: &[f32], b: &[f32]| a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-6);
+    let actions = task.discrete_actions();
+    for repeat in [1usize, 4] {
+        let cfg = NfqConfig { action_repeat: Some(repeat), horizon: Some(8 * repeat), ..Default::default() };
+        let mut sim = Simulator::headless(task).unwrap();
+        let mut env = TaskEnv::new(&mut sim, View::TwoFrames, &cfg, (vec![0.0; 6], vec![1.0; 6]));
+        let s0 = env.reset().unwrap();
+        let o1 = env.step(actions.len() - 1).unwrap();
+        let o2 = env.step(0).unwrap();
+
+        let mut by_hand = Simulator::headless(task).unwrap();
+        let (qpos, qvel) = task.control_start();
+        by_hand.reset(&qpos, &qvel);
+        let mut p = vec![positions(&by_hand)]; // one per control step
+        for a in [actions.len() - 1, 0] {
+            for _ in 0..repeat {
+                by_hand.step(&actions[a]);
+                p.push(positions(&by_hand));
+            }
+        }
+        assert!(close(&s0, &expect(&p[0], &p[0])), "repeat {repeat}: start {s0:?}");
+        for (o, t) in [(&o1, repeat), (&o2, 2 * repeat)] {
+            assert!(p[t][1] != p[t - 1][1], "the pole should move");
+            assert!(close(&o.state, &expect(&p[t], &p[t - 1])), "repeat {repeat}, step {t}: {:?}", o.state);
+        }
+
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let s = env.reset_random(&mut rng).unwrap();
+        let (qpos, qvel) = task.random_start(&mut rand_chacha::ChaCha8Rng::seed_from_u64(3));
+        by_hand.reset(&qpos, &qvel);
+        let before = positions(&by_hand);
+        by_hand.step(&vec![0.0; task.action_dim()]);
+        assert!(close(&s, &expect(&positions(&by_hand), &before)), "repeat {repeat}: random start {s:?}");
+    }
+}
+
 #[test]
 fn nfq_renders_as_the_training_collect_did() {
     use pve::stages::nfq::collect_supersample;

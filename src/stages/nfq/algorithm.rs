@@ -90,7 +90,8 @@ pub struct NfqConfig {
     /// Independent trials per state source (the paper: 50).
     pub trials: usize,
     pub epochs: usize,
-    /// State sources: "trained" (the PVE), "random" (the untrained PVE), "true_state".
+    /// State sources: "trained" (the PVE), "random" (the untrained PVE), "true_state",
+    /// "two_frames" (true positions and their change over the PVE's two frames).
     pub sources: Vec<String>,
     /// Control steps per episode (default: the task's control horizon).
     pub horizon: Option<usize>,
@@ -160,7 +161,7 @@ impl Default for NfqConfig {
             seed: 0,
             trials: 5,
             epochs: 50,
-            sources: SOURCES.iter().map(|s| s.to_string()).collect(),
+            sources: SOURCES[..3].iter().map(|s| s.to_string()).collect(),
             horizon: None,
             action_repeat: None,
             hidden: 250,
@@ -235,8 +236,9 @@ pub const COSTS: [&str; 2] = ["reward", "goal"];
 /// The input scalings NFQ knows (`NfqConfig::input_scaling`).
 pub const SCALINGS: [&str; 2] = ["per_dimension", "shared"];
 
-/// The state sources the nfq stage knows.
-pub const SOURCES: [&str; 3] = ["trained", "random", "true_state"];
+/// The state sources the nfq stage knows; all but the last (`two_frames`, a diagnostic) by
+/// default.
+pub const SOURCES: [&str; 4] = ["trained", "random", "true_state", "two_frames"];
 
 impl NfqConfig {
     /// The preset's values; None for an unknown preset (`validate` names it).

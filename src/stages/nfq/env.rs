@@ -1,5 +1,5 @@
 //! The task under control from one state source: the simulator stepped with NFQ's discrete
-//! actions, each observation rendered and encoded (or the true state), standardised.
+//! actions, each observation rendered and encoded (or read from the simulator), standardised.
 
 use anyhow::{Result, bail};
 use candle_core::{DType, Device, Tensor};
@@ -12,8 +12,14 @@ use crate::stages::nfq::algorithm::{Env, NfqConfig, Outcome};
 
 /// How an environment turns the simulator's state into NFQ's input.
 pub enum View<'a> {
-    Encoder { enc: &'a Encoder, alpha: f64 },
+    Encoder {
+        enc: &'a Encoder,
+        alpha: f64,
+    },
     TrueState,
+    /// The probe's two-frame floor as a state: the true positions at the decision's last
+    /// frame and their change since the frame before, taken where an encoder's two frames are.
+    TwoFrames,
 }
 
 /// A task under control from one state source.
@@ -75,6 +81,11 @@ impl<'a> TaskEnv<'a> {
         self.sim.reset(qpos, qvel);
         let state = match self.view {
             View::TrueState => self.true_state(),
+            View::TwoFrames => {
+                let prev = self.true_positions();
+                self.sim.step(&vec![0.0; self.task.action_dim()]);
+                self.two_frames(&prev)
+            }
             View::Encoder { alpha, .. } => {
                 self.sim.render_into(&mut self.frames)?;
                 self.sim.step(&vec![0.0; self.task.action_dim()]);
@@ -92,6 +103,21 @@ impl<'a> TaskEnv<'a> {
     /// The simulator's state as the task's probe targets (the `true_state` source).
     fn true_state(&self) -> Vec<f32> {
         self.task.targets(self.sim.qpos(), self.sim.qvel()).iter().map(|&v| v as f32).collect()
+    }
+
+    /// The task's position targets now (the `two_frames` source's s_p).
+    fn true_positions(&self) -> Vec<f32> {
+        let mut p = self.true_state();
+        p.truncate(self.task.position_targets());
+        p
+    }
+
+    /// [p; p - prev] from the positions now and at the frame before (`two_frames`).
+    fn two_frames(&mut self, prev: &[f32]) -> Vec<f32> {
+        let now = self.true_positions();
+        let change = now.iter().zip(prev).map(|(a, b)| a - b).collect::<Vec<_>>();
+        self.prev_sp = now.clone();
+        [now, change].concat()
     }
 
     fn standardise(&self, mut s: Vec<f32>) -> Vec<f32> {
@@ -124,6 +150,10 @@ impl Env for TaskEnv<'_> {
         self.sim.reset(&qpos, &qvel);
         let state = match self.view {
             View::TrueState => self.true_state(),
+            View::TwoFrames => {
+                let now = self.true_positions();
+                self.two_frames(&now)
+            }
             View::Encoder { .. } => {
                 self.sim.render_into(&mut self.frames)?;
                 let sp = self.encode()?;
@@ -148,7 +178,8 @@ impl Env for TaskEnv<'_> {
 
     fn step(&mut self, action: usize) -> Result<Outcome> {
         let (mut reward, mut cost) = (0.0, 0.0);
-        let render = matches!(self.view, View::Encoder { .. });
+        let (render, two_frames) = (matches!(self.view, View::Encoder { .. }), matches!(self.view, View::TwoFrames));
+        let mut before_last = None; // `two_frames`: the positions at the decision's last frame but one
         for i in 0..self.repeat {
             self.sim.step(&self.actions[action]);
             let r = self.task.reward(self.sim.qpos(), self.sim.qvel());
@@ -160,9 +191,16 @@ impl Env for TaskEnv<'_> {
             if render && i + 2 >= self.repeat {
                 self.sim.render_into(&mut self.frames)?;
             }
+            if two_frames && i + 2 == self.repeat {
+                before_last = Some(self.true_positions());
+            }
         }
         let state = match self.view {
             View::TrueState => self.true_state(),
+            View::TwoFrames => {
+                let prev = before_last.unwrap_or_else(|| self.prev_sp.clone());
+                self.two_frames(&prev)
+            }
             View::Encoder { alpha, .. } => {
                 let sp = self.encode()?;
                 let k = sp.len() / if self.repeat >= 2 { 2 } else { 1 };

@@ -3,7 +3,9 @@
 //! s_v = alpha (s_p(t) - s_p(t-1)) from the current and the previous control step's frames),
 //! and NFQ ([`crate::stages::nfq::algorithm`]) learns to control the task from those states. The same code and
 //! seeds run three state sources: the trained PVE, the untrained PVE (the paper's baseline,
-//! the initialisation training started from) and the true simulator state (an upper bound).
+//! the initialisation training started from) and the true simulator state (an upper bound),
+//! and a fourth on request: `two_frames`, the true positions at the two frames a PVE state
+//! is made of, the best any two-frame encoder can see (the probe's two-frame floor).
 //!
 //! Every state dimension is standardised with the mean and std of that source's states over
 //! the training split (the encode stage's tables), so the Q-network sees comparable scales
@@ -70,24 +72,27 @@ fn source_stats(
     );
     // The states over every frame with a velocity (an episode's first has none); the true
     // state over every frame.
-    let mut lf = crate::io::frame::scan(&path)?;
-    let names = crate::io::frame::column_names(&mut lf)?;
-    let columns: Vec<String> = if source == "true_state" {
-        let targets: Vec<String> = task.target_names().iter().map(|n| n.to_string()).collect();
-        for n in &targets {
-            ensure!(names.contains(n), "{}: column '{n}' missing (a target of {task})", path.display());
-        }
-        targets
+    let targets: Vec<String> = task.target_names().iter().map(|n| n.to_string()).collect();
+    let selected = if source == "two_frames" {
+        crate::stages::probe::Split::two_frames(&path, &targets, task.position_targets())?.states
     } else {
-        let dim = encode::state_dim(&path, &names)?;
-        ensure!(dim == k, "{}: states have {dim} dimensions, the model {k}", path.display());
-        lf = lf.filter(col("step").gt(lit(0u32)));
-        ["p", "v"].iter().flat_map(|x| (0..k).map(move |d| format!("{x}_{d}"))).collect()
+        let mut lf = crate::io::frame::scan(&path)?;
+        let names = crate::io::frame::column_names(&mut lf)?;
+        let columns: Vec<String> = if source == "true_state" {
+            for n in &targets {
+                ensure!(names.contains(n), "{}: column '{n}' missing (a target of {task})", path.display());
+            }
+            targets
+        } else {
+            let dim = encode::state_dim(&path, &names)?;
+            ensure!(dim == k, "{}: states have {dim} dimensions, the model {k}", path.display());
+            lf = lf.filter(col("step").gt(lit(0u32)));
+            ["p", "v"].iter().flat_map(|x| (0..k).map(move |d| format!("{x}_{d}"))).collect()
+        };
+        lf.select(columns.iter().map(|c| col(c.as_str())).collect::<Vec<_>>())
+            .collect()
+            .map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))?
     };
-    let selected = lf
-        .select(columns.iter().map(|c| col(c.as_str())).collect::<Vec<_>>())
-        .collect()
-        .map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))?;
     let (mean, std) = crate::stats::column_mean_std(&selected).with_context(|| format!("{}", path.display()))?;
     Ok((mean.iter().map(|&m| m as f32).collect(), std.iter().map(|&s| s.max(1e-6) as f32).collect()))
 }
@@ -213,6 +218,7 @@ pub fn nfq(
                         let view = match source.as_str() {
                             "trained" => View::Encoder { enc: &trained, alpha },
                             "random" => View::Encoder { enc: &random, alpha },
+                            "two_frames" => View::TwoFrames,
                             _ => View::TrueState,
                         };
                         let mut env = TaskEnv::new(&mut sim, view, &cfg, stats[source].clone());
