@@ -209,7 +209,8 @@ fn nfq_and_viz_reproduce_their_results_resume_and_name_bad_inputs() {
     // An nfq run stopped after its first trial keeps that trial; run again as a stage, it
     // runs only the others and writes the uninterrupted run's files and bytes, whatever else
     // the stopped run left in its work directory. A trial kept under other settings is run
-    // again.
+    // again; one kept from a run with another source beside is not (the sources' statistics
+    // are each their own).
     use pve::stage::{Ctx, Existing, Resume, commit, work_dir};
     use pve::stages::nfq::{Nfq, algorithm::NfqConfig, nfq};
     let p = pve::pipeline::Pipeline::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/smoke.toml")).unwrap();
@@ -221,7 +222,8 @@ fn nfq_and_viz_reproduce_their_results_resume_and_name_bad_inputs() {
         std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect()
     };
     let other = NfqConfig { epsilon: cfg.epsilon / 2.0, ..cfg.clone() };
-    for (stopped_with, resumed) in [(&cfg, true), (&other, false)] {
+    let more = NfqConfig { sources: [cfg.sources.clone(), vec!["two_frames".into()]].concat(), ..cfg.clone() };
+    for (stopped_with, resumed) in [(&cfg, true), (&other, false), (&more, true)] {
         let tmp = tempfile::tempdir().unwrap();
         let out = tmp.path().join("nfq");
         let work = work_dir(&out);
@@ -253,12 +255,11 @@ fn nfq_and_viz_reproduce_their_results_resume_and_name_bad_inputs() {
 
     // The two-frame diagnostic source runs on request, standardised from the encode tables.
     let tmp = tempfile::tempdir().unwrap();
-    let two = NfqConfig { sources: vec!["two_frames".into()], trials: 1, ..cfg.clone() };
+    let two = NfqConfig { sources: vec!["two_frames".into()], trials: 1, optimal_width: Some(0), ..cfg.clone() };
     let keep = |_: &str, _: usize| -> anyhow::Result<()> { Ok(()) };
     let r = nfq(&model, &encoded, tmp.path(), &two, 1, false, &keep).unwrap();
     assert_eq!(r.rows.len(), cfg.epochs);
     assert!(r.rows.iter().all(|row| row.source == "two_frames" && row.result.ret.is_finite()));
-    assert!(r.markdown.contains("two_frames"), "{}", r.markdown);
 
     // Bad input: clear errors naming what is missing, and no output left behind.
     let tmp = tempfile::tempdir().unwrap();

@@ -10,3 +10,4 @@ pub mod mcap_file;
 pub mod proto;
 pub mod sim;
 pub mod task;
+pub mod two_frames;

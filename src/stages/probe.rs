@@ -281,25 +281,7 @@ impl Split {
     /// The two-frame floor's rows: the same rows as [`Split::read`], the representation the
     /// true positions (the task's first `positions` targets) at t and their change since t-1.
     pub fn two_frames(path: &Path, targets: &[String], positions: usize) -> Result<Split> {
-        let positions = &targets[..positions];
-        let previous = |c: &str| col(c).shift(lit(1)).over([col("episode")]);
-        let mut before = vec![previous("step")?.alias("step_previous")];
-        for t in positions {
-            before.push((col(t.as_str()) - previous(t)?).alias(format!("{t}_change")));
-        }
-        let df = crate::io::frame::scan(path)?
-            .with_columns(before)
-            .filter(col("step").gt(lit(0u32)))
-            .collect()
-            .map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))?;
-        let (step, before) = (crate::io::frame::floats(&df, "step")?, crate::io::frame::floats(&df, "step_previous")?);
-        ensure!(
-            step.iter().zip(&before).all(|(s, b)| *b == s - 1.0),
-            "{}: an episode's rows are not consecutive steps (the two-frame floor needs frame t-1 before t)",
-            path.display()
-        );
-        let states: Vec<String> =
-            positions.iter().cloned().chain(positions.iter().map(|t| format!("{t}_change"))).collect();
+        let (df, states) = crate::data::two_frames::table(path, targets, positions)?;
         Ok(Split { states: df.select(states)?, targets: df.select(targets.iter().map(String::as_str))? })
     }
 

@@ -70,11 +70,12 @@ fn source_stats(
         path.display(),
         meta["model_sha256"]
     );
-    // The states over every frame with a velocity (an episode's first has none); the true
-    // state over every frame.
+    // The states over every frame with a velocity (an episode's first has none; `two_frames`
+    // too); the true state over every frame.
     let targets: Vec<String> = task.target_names().iter().map(|n| n.to_string()).collect();
     let selected = if source == "two_frames" {
-        crate::stages::probe::Split::two_frames(&path, &targets, task.position_targets())?.states
+        let (df, states) = crate::data::two_frames::table(&path, &targets, task.position_targets())?;
+        df.select(states)?
     } else {
         let mut lf = crate::io::frame::scan(&path)?;
         let names = crate::io::frame::column_names(&mut lf)?;
@@ -155,8 +156,9 @@ pub fn nfq(
         let (mean, std) = source_stats(encode_dir, s, task, &model_hash, trained.shape.state_dim)?;
         stats.insert(s.clone(), (mean, scale(std, &cfg.input_scaling)));
     }
-    // What a trial's result depends on besides its source and seed: the trial count, the
-    // sources, the base seed and the optimal reference's search do not change it.
+    // What a trial's result depends on besides its source, that source's standardisation and
+    // its seed: the trial count, the other sources, the base seed and the optimal reference's
+    // search do not change it.
     let mut settings = serde_json::to_value(&cfg)?;
     for k in ["seed", "trials", "sources", "optimal_width", "optimal_cell"] {
         settings.as_object_mut().expect("a config is a table").remove(k);
@@ -164,7 +166,6 @@ pub fn nfq(
     let identity = serde_json::json!({
         "settings": settings,
         "model_sha256": model_hash,
-        "standardisation": stats.iter().collect::<std::collections::BTreeMap<_, _>>(),
         "camera": camera,
         "supersample": supersample,
         "code": crate::pipeline::code_hash::of(module_path!()),
@@ -208,7 +209,8 @@ pub fn nfq(
                         let j = next.fetch_add(1, Ordering::Relaxed);
                         let Some((source, trial)) = jobs.get(j) else { return Ok(done) };
                         let seed = cfg.seed + *trial as u64;
-                        let (file, key) = (trials::path(out, source, seed), trials::key(&identity, source, seed));
+                        let (file, key) =
+                            (trials::path(out, source, seed), trials::key(&identity, source, &stats[source], seed));
                         if let Some(kept) = trials::load(&file, &key, cfg.epochs) {
                             bar.inc(cfg.epochs as u64);
                             resumed.fetch_add(1, Ordering::Relaxed);

@@ -25,11 +25,18 @@ pub fn path(dir: &Path, source: &str, seed: u64) -> PathBuf {
 }
 
 /// The hash that names what a trial's result depends on; `identity` is everything else than
-/// the source and seed (settings, model, standardisation, code, versions). The kernels'
+/// the source, its standardisation (mean, divisor) and the seed (settings, model, code,
+/// versions), so adding a source to a stopped run keeps the other sources' trials. The kernels'
 /// instruction set is in it too: the fit's sums differ in their last bits between them, so
 /// a run resumed on another kind of CPU runs its trials again.
-pub fn key(identity: &serde_json::Value, source: &str, seed: u64) -> String {
-    let id = serde_json::json!({ "identity": identity, "source": source, "seed": seed, "isa": isa() });
+pub fn key(identity: &serde_json::Value, source: &str, standardisation: &(Vec<f32>, Vec<f32>), seed: u64) -> String {
+    let id = serde_json::json!({
+        "identity": identity,
+        "source": source,
+        "standardisation": standardisation,
+        "seed": seed,
+        "isa": isa()
+    });
     format!("{:x}", Sha256::digest(id.to_string()))
 }
 
