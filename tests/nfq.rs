@@ -357,6 +357,42 @@ fn the_two_frames_state_is_true_positions_and_their_last_change() {
     }
 }
 
+/// With `previous_action`, every state is the plain state followed by the values of the action
+/// held over the decision that led to it, zeros at a start (nothing, or the zero action, was
+/// held before its frames), and the Q-network's input grows by the action's dimensions.
+#[test]
+fn the_previous_action_follows_the_state() {
+    use pve::data::sim::Simulator;
+    use pve::stages::nfq::{TaskEnv, View};
+    use rand::SeedableRng;
+    for task in [Task::Cartpole, Task::BallInCup] {
+        let actions = task.discrete_actions();
+        let d = task.target_names().len();
+        let stats = || (vec![0.0; d], vec![1.0; d]);
+        let plain_cfg = NfqConfig::default();
+        let cfg = NfqConfig { previous_action: true, ..Default::default() };
+        let (mut sim_a, mut sim_b) = (Simulator::headless(task).unwrap(), Simulator::headless(task).unwrap());
+        let mut plain = TaskEnv::new(&mut sim_a, View::TrueState, &plain_cfg, stats());
+        let mut with = TaskEnv::new(&mut sim_b, View::TrueState, &cfg, stats());
+        assert_eq!(with.state_dim(), plain.state_dim() + task.action_dim(), "{task}");
+        let zeros = vec![0.0f32; task.action_dim()];
+        let joined = |s: &[f32], a: &[f32]| -> Vec<f32> { s.iter().chain(a).copied().collect() };
+        assert_eq!(with.reset().unwrap(), joined(&plain.reset().unwrap(), &zeros), "{task}: control start");
+        for a in [actions.len() - 1, 0, actions.len() / 2 + 1] {
+            let held: Vec<f32> = actions[a].iter().map(|&v| v as f32).collect();
+            assert!(held.iter().any(|&v| v != 0.0), "{task}: action {a} should push");
+            let (p, w) = (plain.step(a).unwrap(), with.step(a).unwrap());
+            assert_eq!(w.state, joined(&p.state, &held), "{task}: after action {a}");
+            assert_eq!((w.reward, w.rescaled), (p.reward, p.rescaled));
+        }
+        let rng = || rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let (p, w) = (plain.reset_random(&mut rng()).unwrap(), with.reset_random(&mut rng()).unwrap());
+        assert_eq!(w, joined(&p, &zeros), "{task}: random start");
+        let (p, w) = (plain.goal_state(&mut rng()).unwrap(), with.goal_state(&mut rng()).unwrap());
+        assert_eq!(w, joined(&p, &zeros), "{task}: goal state");
+    }
+}
+
 #[test]
 fn nfq_renders_as_the_training_collect_did() {
     use pve::stages::nfq::collect_supersample;

@@ -152,6 +152,16 @@ pub struct NfqConfig {
     pub optimal_width: Option<usize>,
     /// Its state cells: the true state's targets quantised to this step.
     pub optimal_cell: f64,
+    /// Whether every source's state also holds the values of the action held over the decision
+    /// before (0 at a start). A velocity from two frames is the mean over the last control
+    /// step, which does not show what that step's push did to the velocity at its end; the
+    /// action does.
+    #[serde(skip_serializing_if = "is_false")]
+    pub previous_action: bool,
+}
+
+fn is_false(b: &bool) -> bool {
+    !b
 }
 
 impl Default for NfqConfig {
@@ -184,6 +194,7 @@ impl Default for NfqConfig {
             rprop_step0: 0.01,
             rprop_step_max: 1.0,
             input_scaling: "per_dimension".into(),
+            previous_action: false,
         }
     }
 }

@@ -39,6 +39,9 @@ pub struct TaskEnv<'a> {
     horizon_terminal: bool,
     /// The goal region's half-width (hint-to-goal states).
     goal_angle: f64,
+    /// `NfqConfig::previous_action`: each state ends with the values of the action held over
+    /// the decision it ends.
+    previous_action: bool,
 }
 
 impl<'a> TaskEnv<'a> {
@@ -60,6 +63,7 @@ impl<'a> TaskEnv<'a> {
             goal: (cfg.cost == "goal").then_some((cfg.goal_angle, cfg.goal_cost)),
             horizon_terminal: cfg.horizon_terminal(),
             goal_angle: cfg.goal_angle,
+            previous_action: cfg.previous_action,
         }
     }
 
@@ -97,7 +101,7 @@ impl<'a> TaskEnv<'a> {
                 [now.to_vec(), sv].concat()
             }
         };
-        Ok(self.standardise(state))
+        Ok(self.observation(state, None))
     }
 
     /// The simulator's state as the task's probe targets (the `true_state` source).
@@ -120,9 +124,16 @@ impl<'a> TaskEnv<'a> {
         [now, change].concat()
     }
 
-    fn standardise(&self, mut s: Vec<f32>) -> Vec<f32> {
+    /// NFQ's input: the state standardised, then with `previous_action` the values of the
+    /// action held over the decision that led to it (`None`, at a start: zeros, for nothing or
+    /// the zero action was held before its frames).
+    fn observation(&self, mut s: Vec<f32>, action: Option<usize>) -> Vec<f32> {
         for (i, v) in s.iter_mut().enumerate() {
             *v = (*v - self.mean[i]) / self.std[i];
+        }
+        if self.previous_action {
+            let held = action.map_or(vec![0.0; self.task.action_dim()], |a| self.actions[a].clone());
+            s.extend(held.iter().map(|&v| v as f32));
         }
         s
     }
@@ -130,7 +141,7 @@ impl<'a> TaskEnv<'a> {
 
 impl Env for TaskEnv<'_> {
     fn state_dim(&self) -> usize {
-        self.mean.len()
+        self.mean.len() + if self.previous_action { self.task.action_dim() } else { 0 }
     }
     fn n_actions(&self) -> usize {
         self.actions.len()
@@ -162,7 +173,7 @@ impl Env for TaskEnv<'_> {
                 [sp, vec![0.0; k]].concat()
             }
         };
-        Ok(self.standardise(state))
+        Ok(self.observation(state, None))
     }
 
     /// From a random state (see `observe_from`).
@@ -213,6 +224,6 @@ impl Env for TaskEnv<'_> {
         };
         // The paper's reading: the reward shifted to be non-positive, `reward - 1` per step.
         let rescaled = if self.goal.is_some() { -cost } else { reward - self.repeat as f64 };
-        Ok(Outcome { state: self.standardise(state), reward, rescaled })
+        Ok(Outcome { state: self.observation(state, Some(action)), reward, rescaled })
     }
 }
