@@ -154,8 +154,8 @@ pub struct NfqConfig {
     pub optimal_cell: f64,
     /// Whether every source's state also holds the values of the action held over the decision
     /// before (0 at a start). A velocity from two frames is the mean over the last control
-    /// step, which does not show what that step's push did to the velocity at its end; the
-    /// action does.
+    /// step, which does not show what that step's push did to the velocity at its end; this
+    /// adds the push, to test whether that is what a two-frame state lacks.
     #[serde(skip_serializing_if = "is_false")]
     pub previous_action: bool,
 }
