@@ -260,6 +260,7 @@ fn nfq_and_viz_reproduce_their_results_resume_and_name_bad_inputs() {
     let r = nfq(&model, &encoded, tmp.path(), &two, 1, false, &keep).unwrap();
     assert_eq!(r.rows.len(), cfg.epochs);
     assert!(r.rows.iter().all(|row| row.source == "two_frames" && row.result.ret.is_finite()));
+    assert!(r.markdown.contains("two_frames"), "{}", r.markdown);
 
     // Bad input: clear errors naming what is missing, and no output left behind.
     let tmp = tempfile::tempdir().unwrap();
