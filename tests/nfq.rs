@@ -308,53 +308,84 @@ fn the_control_state_is_position_and_alpha_times_the_last_step() {
 /// The `two_frames` state is the true positions where an encoder's frames are taken and their
 /// change since the frame before: [p(t); p(t) - p(t-1)], t-1 one control step back whatever
 /// the action repeat; at the control start the change is 0, from a random start it is over
-/// the one step taken with action 0 (as an encoder sees it). Checked against a simulator
-/// stepped by hand.
+/// the one step taken with action 0 (as an encoder sees it). `two_frames_angle` is the same
+/// with the pole's (cos, sin) change replaced by its angle's: [p(t); x(t) - x(t-1), θ(t) -
+/// θ(t-1)]. Checked against a simulator stepped by hand.
 #[test]
 fn the_two_frames_state_is_true_positions_and_their_last_change() {
     use pve::data::sim::Simulator;
     use pve::stages::nfq::{TaskEnv, View};
     use rand::SeedableRng;
     let task = Task::Cartpole;
-    let positions =
-        |sim: &Simulator| -> Vec<f32> { task.targets(sim.qpos(), sim.qvel())[..3].iter().map(|&v| v as f32).collect() };
-    let expect = |now: &[f32], before: &[f32]| -> Vec<f32> {
-        now.iter().copied().chain(now.iter().zip(before).map(|(a, b)| a - b)).collect()
+    // The positions (x, cos θ, sin θ) and the angle θ.
+    let positions = |sim: &Simulator| -> (Vec<f32>, f32) {
+        (task.targets(sim.qpos(), sim.qvel())[..3].iter().map(|&v| v as f32).collect(), sim.qpos()[1] as f32)
     };
     let close = |a: &[f32], b: &[f32]| a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-6);
     let actions = task.discrete_actions();
-    for repeat in [1usize, 4] {
-        let cfg = NfqConfig { action_repeat: Some(repeat), horizon: Some(8 * repeat), ..Default::default() };
-        let mut sim = Simulator::headless(task).unwrap();
-        let mut env = TaskEnv::new(&mut sim, View::TwoFrames, &cfg, (vec![0.0; 6], vec![1.0; 6]));
-        let s0 = env.reset().unwrap();
-        let o1 = env.step(actions.len() - 1).unwrap();
-        let o2 = env.step(0).unwrap();
+    for angles in [false, true] {
+        let expect = |(now, a): &(Vec<f32>, f32), (before, b): &(Vec<f32>, f32)| -> Vec<f32> {
+            let change: Vec<f32> = match angles {
+                false => now.iter().zip(before).map(|(x, y)| x - y).collect(),
+                true => vec![now[0] - before[0], a - b],
+            };
+            [now.clone(), change].concat()
+        };
+        let dim = if angles { 5 } else { 6 };
+        for repeat in [1usize, 4] {
+            let cfg = NfqConfig { action_repeat: Some(repeat), horizon: Some(8 * repeat), ..Default::default() };
+            let mut sim = Simulator::headless(task).unwrap();
+            let mut env = TaskEnv::new(&mut sim, View::TwoFrames { angles }, &cfg, (vec![0.0; dim], vec![1.0; dim]));
+            let s0 = env.reset().unwrap();
+            let o1 = env.step(actions.len() - 1).unwrap();
+            let o2 = env.step(0).unwrap();
 
-        let mut by_hand = Simulator::headless(task).unwrap();
-        let (qpos, qvel) = task.control_start();
-        by_hand.reset(&qpos, &qvel);
-        let mut p = vec![positions(&by_hand)]; // one per control step
-        for a in [actions.len() - 1, 0] {
-            for _ in 0..repeat {
-                by_hand.step(&actions[a]);
-                p.push(positions(&by_hand));
+            let mut by_hand = Simulator::headless(task).unwrap();
+            let (qpos, qvel) = task.control_start();
+            by_hand.reset(&qpos, &qvel);
+            let mut p = vec![positions(&by_hand)]; // one per control step
+            for a in [actions.len() - 1, 0] {
+                for _ in 0..repeat {
+                    by_hand.step(&actions[a]);
+                    p.push(positions(&by_hand));
+                }
             }
-        }
-        assert!(close(&s0, &expect(&p[0], &p[0])), "repeat {repeat}: start {s0:?}");
-        for (o, t) in [(&o1, repeat), (&o2, 2 * repeat)] {
-            assert!(p[t][1] != p[t - 1][1], "the pole should move");
-            assert!(close(&o.state, &expect(&p[t], &p[t - 1])), "repeat {repeat}, step {t}: {:?}", o.state);
-        }
+            let what = format!("angles {angles}, repeat {repeat}");
+            assert!(close(&s0, &expect(&p[0], &p[0])), "{what}: start {s0:?}");
+            for (o, t) in [(&o1, repeat), (&o2, 2 * repeat)] {
+                assert!(p[t].1 != p[t - 1].1, "the pole should move");
+                assert!(close(&o.state, &expect(&p[t], &p[t - 1])), "{what}, step {t}: {:?}", o.state);
+            }
 
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
-        let s = env.reset_random(&mut rng).unwrap();
-        let (qpos, qvel) = task.random_start(&mut rand_chacha::ChaCha8Rng::seed_from_u64(3));
-        by_hand.reset(&qpos, &qvel);
-        let before = positions(&by_hand);
-        by_hand.step(&vec![0.0; task.action_dim()]);
-        assert!(close(&s, &expect(&positions(&by_hand), &before)), "repeat {repeat}: random start {s:?}");
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+            let s = env.reset_random(&mut rng).unwrap();
+            let (qpos, qvel) = task.random_start(&mut rand_chacha::ChaCha8Rng::seed_from_u64(3));
+            by_hand.reset(&qpos, &qvel);
+            let before = positions(&by_hand);
+            by_hand.step(&vec![0.0; task.action_dim()]);
+            assert!(close(&s, &expect(&positions(&by_hand), &before)), "{what}: random start {s:?}");
+        }
     }
+}
+
+/// The angle turned between two frames is read from (cos, sin) pairs whatever the turn's
+/// sign and across the ±π seam; targets that are not such a pair change by their difference.
+#[test]
+fn the_angle_change_is_the_signed_turn_between_two_frames() {
+    use pve::stages::nfq::env::{angle_changes, changes};
+    let names = ["x", "cos_theta", "sin_theta"];
+    let names_of: Vec<String> = changes(&names).into_iter().map(|(n, ..)| n).collect();
+    assert_eq!(names_of, ["x_change", "theta_change"]);
+    let at = |x: f32, th: f64| [x, th.cos() as f32, th.sin() as f32];
+    for (from, to) in [(0.1, 0.3), (0.3, 0.1), (3.1, -3.1), (-3.1, 3.1), (-1.0, 1.0)] {
+        let turn = angle_changes(&names, &at(0.5, to), &at(0.25, from));
+        let expected = (to - from + std::f64::consts::PI).rem_euclid(2.0 * std::f64::consts::PI) - std::f64::consts::PI;
+        assert!((turn[0] - 0.25).abs() < 1e-7 && (turn[1] as f64 - expected).abs() < 1e-5, "{from} -> {to}: {turn:?}");
+    }
+    // Ball in cup has no angle: every change is a difference.
+    let ball = Task::BallInCup.target_names();
+    assert_eq!(changes(&ball[..4]).iter().filter(|c| c.2).count(), 0);
+    assert_eq!(changes(&ball[..4]).len(), 4);
 }
 
 /// With `previous_action`, every state is the plain state followed by the values of the action

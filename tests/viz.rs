@@ -253,14 +253,17 @@ fn nfq_and_viz_reproduce_their_results_resume_and_name_bad_inputs() {
         assert_eq!(returns(tmp.path()), returns(&first));
     }
 
-    // The two-frame diagnostic source runs on request, standardised from the encode tables.
+    // The two-frame diagnostic sources run on request, standardised from the encode tables.
     let tmp = tempfile::tempdir().unwrap();
-    let two = NfqConfig { sources: vec!["two_frames".into()], trials: 1, optimal_width: Some(0), ..cfg.clone() };
+    let sources = vec!["two_frames".to_string(), "two_frames_angle".into()];
+    let two = NfqConfig { sources: sources.clone(), trials: 1, optimal_width: Some(0), ..cfg.clone() };
     let keep = |_: &str, _: usize| -> anyhow::Result<()> { Ok(()) };
     let r = nfq(&model, &encoded, tmp.path(), &two, 1, false, &keep).unwrap();
-    assert_eq!(r.rows.len(), cfg.epochs);
-    assert!(r.rows.iter().all(|row| row.source == "two_frames" && row.result.ret.is_finite()));
-    assert!(r.markdown.contains("two_frames"), "{}", r.markdown);
+    assert_eq!(r.rows.len(), 2 * cfg.epochs);
+    for s in &sources {
+        assert_eq!(r.rows.iter().filter(|row| &row.source == s && row.result.ret.is_finite()).count(), cfg.epochs);
+        assert!(r.markdown.contains(&format!("| {s} ")), "{s}: {}", r.markdown);
+    }
 
     // Bad input: clear errors naming what is missing, and no output left behind.
     let tmp = tempfile::tempdir().unwrap();

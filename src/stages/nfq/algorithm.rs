@@ -91,7 +91,8 @@ pub struct NfqConfig {
     pub trials: usize,
     pub epochs: usize,
     /// State sources: "trained" (the PVE), "random" (the untrained PVE), "true_state",
-    /// "two_frames" (true positions and their change over the PVE's two frames).
+    /// "two_frames" (true positions and their change over the PVE's two frames),
+    /// "two_frames_angle" (the same with each angle's change as the angle turned).
     pub sources: Vec<String>,
     /// Control steps per episode (default: the task's control horizon).
     pub horizon: Option<usize>,
@@ -247,9 +248,9 @@ pub const COSTS: [&str; 2] = ["reward", "goal"];
 /// The input scalings NFQ knows (`NfqConfig::input_scaling`).
 pub const SCALINGS: [&str; 2] = ["per_dimension", "shared"];
 
-/// The state sources the nfq stage knows; all but the last (`two_frames`, a diagnostic) by
-/// default.
-pub const SOURCES: [&str; 4] = ["trained", "random", "true_state", "two_frames"];
+/// The state sources the nfq stage knows; all but the last two (`two_frames` and
+/// `two_frames_angle`, diagnostics) by default.
+pub const SOURCES: [&str; 5] = ["trained", "random", "true_state", "two_frames", "two_frames_angle"];
 
 impl NfqConfig {
     /// The preset's values; None for an unknown preset (`validate` names it).

@@ -19,7 +19,48 @@ pub enum View<'a> {
     TrueState,
     /// The probe's two-frame floor as a state: the true positions at the decision's last
     /// frame and their change since the frame before, taken where an encoder's two frames are.
-    TwoFrames,
+    /// `angles` (the `two_frames_angle` source): each angle's change is the angle turned
+    /// between the two frames, one value, instead of the change of its cos and sin.
+    TwoFrames {
+        angles: bool,
+    },
+}
+
+/// How the `two_frames_angle` state measures the change of each position target over two
+/// frames: a `cos_n`, `sin_n` pair is the angle n, changed by the angle turned (radians);
+/// any other target by its difference. One (name, index of its first target, is an angle)
+/// per change.
+pub fn changes(positions: &[&str]) -> Vec<(String, usize, bool)> {
+    let mut out = Vec::new();
+    let mut i = 0;
+    while i < positions.len() {
+        let angle = positions[i].strip_prefix("cos_").filter(|n| positions.get(i + 1) == Some(&&*format!("sin_{n}")));
+        match angle {
+            Some(n) => {
+                out.push((format!("{n}_change"), i, true));
+                i += 2;
+            }
+            None => {
+                out.push((format!("{}_change", positions[i]), i, false));
+                i += 1;
+            }
+        }
+    }
+    out
+}
+
+/// The changes of [`changes`] from the positions at a frame (`now`) and the frame before.
+pub fn angle_changes(positions: &[&str], now: &[f32], before: &[f32]) -> Vec<f32> {
+    let f = |v: &[f32], i: usize| v[i] as f64;
+    changes(positions)
+        .iter()
+        .map(|&(_, i, angle)| match angle {
+            // The signed angle from (cos, sin) before to (cos, sin) now.
+            true => (f(before, i) * f(now, i + 1) - f(before, i + 1) * f(now, i))
+                .atan2(f(before, i) * f(now, i) + f(before, i + 1) * f(now, i + 1)) as f32,
+            false => now[i] - before[i],
+        })
+        .collect()
 }
 
 /// A task under control from one state source.
@@ -85,7 +126,7 @@ impl<'a> TaskEnv<'a> {
         self.sim.reset(qpos, qvel);
         let state = match self.view {
             View::TrueState => self.true_state(),
-            View::TwoFrames => {
+            View::TwoFrames { .. } => {
                 let prev = self.true_positions();
                 self.sim.step(&vec![0.0; self.task.action_dim()]);
                 self.two_frames(&prev)
@@ -116,10 +157,16 @@ impl<'a> TaskEnv<'a> {
         p
     }
 
-    /// [p; p - prev] from the positions now and at the frame before (`two_frames`).
+    /// [p; p - prev] from the positions now and at the frame before (`two_frames`; with
+    /// `angles`, [p; angle_changes]).
     fn two_frames(&mut self, prev: &[f32]) -> Vec<f32> {
         let now = self.true_positions();
-        let change = now.iter().zip(prev).map(|(a, b)| a - b).collect::<Vec<_>>();
+        let change = match self.view {
+            View::TwoFrames { angles: true } => {
+                angle_changes(&self.task.target_names()[..self.task.position_targets()], &now, prev)
+            }
+            _ => now.iter().zip(prev).map(|(a, b)| a - b).collect::<Vec<_>>(),
+        };
         self.prev_sp = now.clone();
         [now, change].concat()
     }
@@ -161,7 +208,7 @@ impl Env for TaskEnv<'_> {
         self.sim.reset(&qpos, &qvel);
         let state = match self.view {
             View::TrueState => self.true_state(),
-            View::TwoFrames => {
+            View::TwoFrames { .. } => {
                 let now = self.true_positions();
                 self.two_frames(&now)
             }
@@ -189,7 +236,8 @@ impl Env for TaskEnv<'_> {
 
     fn step(&mut self, action: usize) -> Result<Outcome> {
         let (mut reward, mut cost) = (0.0, 0.0);
-        let (render, two_frames) = (matches!(self.view, View::Encoder { .. }), matches!(self.view, View::TwoFrames));
+        let (render, two_frames) =
+            (matches!(self.view, View::Encoder { .. }), matches!(self.view, View::TwoFrames { .. }));
         let mut before_last = None; // `two_frames`: the positions at the decision's last frame but one
         for i in 0..self.repeat {
             self.sim.step(&self.actions[action]);
@@ -208,7 +256,7 @@ impl Env for TaskEnv<'_> {
         }
         let state = match self.view {
             View::TrueState => self.true_state(),
-            View::TwoFrames => {
+            View::TwoFrames { .. } => {
                 let prev = before_last.unwrap_or_else(|| self.prev_sp.clone());
                 self.two_frames(&prev)
             }

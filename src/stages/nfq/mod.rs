@@ -4,8 +4,10 @@
 //! and NFQ ([`crate::stages::nfq::algorithm`]) learns to control the task from those states. The same code and
 //! seeds run three state sources: the trained PVE, the untrained PVE (the paper's baseline,
 //! the initialisation training started from) and the true simulator state (an upper bound),
-//! and a fourth on request: `two_frames`, the true positions at the two frames a PVE state
-//! is made of, the best any two-frame encoder can see (the probe's two-frame floor).
+//! and two more on request: `two_frames`, the true positions at the two frames a PVE state
+//! is made of, the best any two-frame encoder can see (the probe's two-frame floor), and
+//! `two_frames_angle`, the same with each angle's change as the angle turned (one value)
+//! instead of the change of its cos and sin.
 //!
 //! Every state dimension is standardised with the mean and std of that source's states over
 //! the training split (the encode stage's tables), so the Q-network sees comparable scales
@@ -29,7 +31,7 @@ use crate::stages::encode;
 use algorithm::NfqConfig;
 use curves::{plot_curves, report_markdown, summarise, write_curves, write_epochs, write_optimal};
 use optimal::Reference;
-use polars::prelude::{col, lit};
+use polars::prelude::{Column, DataFrame, PolarsResult, col, lit};
 use serde::Deserialize;
 
 pub mod algorithm;
@@ -77,6 +79,8 @@ fn source_stats(
     let selected = if source == "two_frames" {
         let (df, states) = crate::data::two_frames::table(&path, &targets, task.position_targets())?;
         df.select(states)?
+    } else if source == "two_frames_angle" {
+        two_frames_angle_table(&path, task)?
     } else {
         let mut lf = crate::io::frame::scan(&path)?;
         let names = crate::io::frame::column_names(&mut lf)?;
@@ -97,6 +101,31 @@ fn source_stats(
     };
     let (mean, std) = crate::stats::column_mean_std(&selected).with_context(|| format!("{}", path.display()))?;
     Ok((mean.iter().map(|&m| m as f32).collect(), std.iter().map(|&s| s.max(1e-6) as f32).collect()))
+}
+
+/// The `two_frames_angle` states over the training split: the two-frame table's positions
+/// and, from them and their change, [`env::angle_changes`].
+fn two_frames_angle_table(path: &Path, task: Task) -> Result<DataFrame> {
+    let targets: Vec<String> = task.target_names().iter().map(|n| n.to_string()).collect();
+    let positions = &task.target_names()[..task.position_targets()];
+    let (df, _) = crate::data::two_frames::table(path, &targets, positions.len())?;
+    let read = |suffix: &str| -> Result<Vec<Vec<f64>>> {
+        positions.iter().map(|p| crate::io::frame::floats(&df, &format!("{p}{suffix}"))).collect()
+    };
+    let (now, change) = (read("")?, read("_change")?);
+    let mut columns: Vec<Vec<f32>> = vec![Vec::with_capacity(df.height()); env::changes(positions).len()];
+    for r in 0..df.height() {
+        let p: Vec<f32> = now.iter().map(|c| c[r] as f32).collect();
+        let before: Vec<f32> = now.iter().zip(&change).map(|(c, d)| (c[r] - d[r]) as f32).collect();
+        for (column, v) in columns.iter_mut().zip(env::angle_changes(positions, &p, &before)) {
+            column.push(v);
+        }
+    }
+    let mut out: Vec<Column> = positions.iter().map(|p| df.column(p).cloned()).collect::<PolarsResult<_>>()?;
+    for ((name, ..), values) in env::changes(positions).into_iter().zip(columns) {
+        out.push(Column::new(name.into(), values));
+    }
+    Ok(DataFrame::new_infer_height(out)?)
 }
 
 pub struct NfqReport {
@@ -221,7 +250,8 @@ pub fn nfq(
                         let view = match source.as_str() {
                             "trained" => View::Encoder { enc: &trained, alpha },
                             "random" => View::Encoder { enc: &random, alpha },
-                            "two_frames" => View::TwoFrames,
+                            "two_frames" => View::TwoFrames { angles: false },
+                            "two_frames_angle" => View::TwoFrames { angles: true },
                             _ => View::TrueState,
                         };
                         let mut env = TaskEnv::new(&mut sim, view, &cfg, stats[source].clone());
