@@ -424,6 +424,55 @@ fn the_previous_action_follows_the_state() {
     }
 }
 
+/// `cross_products` are s_p,i s_v,j - s_p,j s_v,i over the pairs i < j: for a point turning on a
+/// circle of centre c and radius r, the pair's term less c's (linear in s_v) is r² times the
+/// angular rate, whatever the angle.
+#[test]
+fn the_cross_products_give_the_rate_an_angle_turns_on_a_circle() {
+    use pve::stages::nfq::env::cross_products;
+    assert_eq!(
+        cross_products(&[1.0, 2.0, 3.0, 5.0, 7.0, 11.0]),
+        [1.0 * 7.0 - 2.0 * 5.0, 11.0 - 3.0 * 5.0, 2.0 * 11.0 - 3.0 * 7.0]
+    );
+    let (c, r, rate) = ([0.3f64, -0.2], 1.7f64, 0.9f64);
+    for th in [-3.0f64, -1.0, 0.0, 0.5, 2.5] {
+        let p = [c[0] + r * th.cos(), c[1] + r * th.sin()];
+        let v = [-r * rate * th.sin(), r * rate * th.cos()];
+        let term = cross_products(&[p[0] as f32, p[1] as f32, v[0] as f32, v[1] as f32])[0] as f64;
+        let centre = c[0] * v[1] - c[1] * v[0];
+        assert!(((term - centre) / (r * r) - rate).abs() < 1e-5, "angle {th}: {term}");
+    }
+}
+
+/// With `cross_products`, a state of positions and one velocity per position (`two_frames`, an
+/// encoder's) is followed by its cross products of the standardised values, and the
+/// Q-network's input grows by k (k - 1) / 2; the true state, whose velocity is already the
+/// angle's rate, is left as it is.
+#[test]
+fn the_cross_products_follow_a_position_velocity_state() {
+    use pve::data::sim::Simulator;
+    use pve::stages::nfq::env::cross_products;
+    use pve::stages::nfq::{TaskEnv, View};
+    let task = Task::Cartpole;
+    let cfg = NfqConfig { cross_products: true, ..Default::default() };
+    let stats = (vec![0.1f32, -0.2, 0.3, 0.0, 0.05, -0.05], vec![2.0f32, 0.5, 1.5, 0.25, 4.0, 1.0]);
+    let (mut sim_a, mut sim_b) = (Simulator::headless(task).unwrap(), Simulator::headless(task).unwrap());
+    let mut plain = TaskEnv::new(&mut sim_a, View::TwoFrames { angles: false }, &NfqConfig::default(), stats.clone());
+    let mut with = TaskEnv::new(&mut sim_b, View::TwoFrames { angles: false }, &cfg, stats);
+    assert_eq!((plain.state_dim(), with.state_dim()), (6, 9));
+    let joined = |s: Vec<f32>| -> Vec<f32> { [s.clone(), cross_products(&s)].concat() };
+    assert_eq!(with.reset().unwrap(), joined(plain.reset().unwrap()), "control start");
+    for a in [2, 0, 2] {
+        let (p, w) = (plain.step(a).unwrap(), with.step(a).unwrap());
+        assert!(w.state[9 - 3..].iter().any(|&v| v != 0.0), "after action {a}: {:?}", w.state);
+        assert_eq!(w.state, joined(p.state), "after action {a}");
+    }
+    let d = task.target_names().len();
+    let mut sim = Simulator::headless(task).unwrap();
+    let truth = TaskEnv::new(&mut sim, View::TrueState, &cfg, (vec![0.0; d], vec![1.0; d]));
+    assert_eq!(truth.state_dim(), d, "the true state gains nothing");
+}
+
 #[test]
 fn nfq_renders_as_the_training_collect_did() {
     use pve::stages::nfq::collect_supersample;

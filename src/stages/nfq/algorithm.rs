@@ -159,6 +159,15 @@ pub struct NfqConfig {
     /// adds the push, to test whether that is what a two-frame state lacks.
     #[serde(skip_serializing_if = "is_false")]
     pub previous_action: bool,
+    /// Whether the state of each source made of positions and their velocities, one velocity
+    /// per position (trained, random, two_frames), also holds s_p,i s_v,j - s_p,j s_v,i for
+    /// every pair i < j of its standardised positions s_p and velocities s_v. An angle held on
+    /// a closed curve (cos θ and sin θ, or the PVE's positions) turns at a rate that is linear
+    /// in these and s_v (on a circle: the cross product of the position from the centre with
+    /// the velocity, over the squared radius), a product the Q-network's sigmoids would
+    /// otherwise have to approximate. The other sources already hold the angle's own rate.
+    #[serde(skip_serializing_if = "is_false")]
+    pub cross_products: bool,
 }
 
 fn is_false(b: &bool) -> bool {
@@ -196,6 +205,7 @@ impl Default for NfqConfig {
             rprop_step_max: 1.0,
             input_scaling: "per_dimension".into(),
             previous_action: false,
+            cross_products: false,
         }
     }
 }

@@ -63,6 +63,19 @@ pub fn angle_changes(positions: &[&str], now: &[f32], before: &[f32]) -> Vec<f32
         .collect()
 }
 
+/// `NfqConfig::cross_products` of a state [s_p; s_v] with one velocity per position:
+/// s_p,i s_v,j - s_p,j s_v,i for every pair i < j, in the order (0, 1), (0, 2), .., (1, 2), ..
+pub fn cross_products(state: &[f32]) -> Vec<f32> {
+    let (p, v) = state.split_at(state.len() / 2);
+    let mut out = Vec::with_capacity(p.len() * p.len().saturating_sub(1) / 2);
+    for i in 0..p.len() {
+        for j in i + 1..p.len() {
+            out.push(p[i] * v[j] - p[j] * v[i]);
+        }
+    }
+    out
+}
+
 /// A task under control from one state source.
 pub struct TaskEnv<'a> {
     pub sim: &'a mut Simulator,
@@ -83,6 +96,9 @@ pub struct TaskEnv<'a> {
     /// `NfqConfig::previous_action`: each state ends with the values of the action held over
     /// the decision it ends.
     previous_action: bool,
+    /// `NfqConfig::cross_products`, where the view's state is [s_p; s_v] with one velocity per
+    /// position (the encoders', `two_frames`).
+    cross_products: bool,
 }
 
 impl<'a> TaskEnv<'a> {
@@ -90,6 +106,7 @@ impl<'a> TaskEnv<'a> {
     pub fn new(sim: &'a mut Simulator, view: View<'a>, cfg: &NfqConfig, stats: (Vec<f32>, Vec<f32>)) -> TaskEnv<'a> {
         let task = sim.task();
         let (decisions, repeat) = cfg.decisions(task);
+        let positions_and_velocities = matches!(view, View::Encoder { .. } | View::TwoFrames { angles: false });
         TaskEnv {
             sim,
             view,
@@ -105,6 +122,7 @@ impl<'a> TaskEnv<'a> {
             horizon_terminal: cfg.horizon_terminal(),
             goal_angle: cfg.goal_angle,
             previous_action: cfg.previous_action,
+            cross_products: cfg.cross_products && positions_and_velocities,
         }
     }
 
@@ -171,12 +189,16 @@ impl<'a> TaskEnv<'a> {
         [now, change].concat()
     }
 
-    /// NFQ's input: the state standardised, then with `previous_action` the values of the
-    /// action held over the decision that led to it (`None`, at a start: zeros, for nothing or
-    /// the zero action was held before its frames).
+    /// NFQ's input: the state standardised, then its `cross_products`, then with
+    /// `previous_action` the values of the action held over the decision that led to it
+    /// (`None`, at a start: zeros, for nothing or the zero action was held before its frames).
     fn observation(&self, mut s: Vec<f32>, action: Option<usize>) -> Vec<f32> {
         for (i, v) in s.iter_mut().enumerate() {
             *v = (*v - self.mean[i]) / self.std[i];
+        }
+        if self.cross_products {
+            let c = cross_products(&s);
+            s.extend(c);
         }
         if self.previous_action {
             let held = action.map_or(vec![0.0; self.task.action_dim()], |a| self.actions[a].clone());
@@ -188,7 +210,9 @@ impl<'a> TaskEnv<'a> {
 
 impl Env for TaskEnv<'_> {
     fn state_dim(&self) -> usize {
-        self.mean.len() + if self.previous_action { self.task.action_dim() } else { 0 }
+        let k = self.mean.len() / 2;
+        let crossed = if self.cross_products { k * k.saturating_sub(1) / 2 } else { 0 };
+        self.mean.len() + crossed + if self.previous_action { self.task.action_dim() } else { 0 }
     }
     fn n_actions(&self) -> usize {
         self.actions.len()

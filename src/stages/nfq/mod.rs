@@ -12,7 +12,9 @@
 //! Every state dimension is standardised with the mean and std of that source's states over
 //! the training split (the encode stage's tables), so the Q-network sees comparable scales
 //! whatever the encoder's. An episode's first velocity state is 0: it starts at rest.
-//! With `previous_action`, each state also ends with the action held over the decision before.
+//! With `cross_products`, a state of positions and velocities also holds their pairwise cross
+//! products; with `previous_action`, each state also ends with the action held over the
+//! decision before.
 
 use std::collections::HashMap;
 use std::path::Path;
