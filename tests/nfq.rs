@@ -464,7 +464,7 @@ fn the_cross_products_follow_a_position_velocity_state() {
     assert_eq!(with.reset().unwrap(), joined(plain.reset().unwrap()), "control start");
     for a in [2, 0, 2] {
         let (p, w) = (plain.step(a).unwrap(), with.step(a).unwrap());
-        assert!(w.state[9 - 3..].iter().any(|&v| v != 0.0), "after action {a}: {:?}", w.state);
+        assert!(w.state[6..].iter().any(|&v| v != 0.0), "after action {a}: {:?}", w.state);
         assert_eq!(w.state, joined(p.state), "after action {a}");
     }
     let d = task.target_names().len();
