@@ -153,7 +153,7 @@ fn synthetic_episodes(size: usize, steps: usize, n: usize) -> Vec<crate::data::e
 /// a warm-up fit; the median of transition-passes/s (transitions x epochs / seconds). The same
 /// fit and data as `bench/torch_nfq_fit.py`.
 pub fn nfq_bench(transitions: usize, epochs: usize, rounds: usize) -> Result<String> {
-    use crate::model::rprop::Rprop;
+    use crate::model::rprop::{Rprop, STEP_MIN};
     use crate::stages::nfq::algorithm::{QNet, Transition, fit};
     anyhow::ensure!(
         transitions >= 1 && epochs >= 1 && rounds >= 1,
@@ -175,7 +175,7 @@ pub fn nfq_bench(transitions: usize, epochs: usize, rounds: usize) -> Result<Str
     let mut loss = 0.0;
     for r in 0..=rounds {
         let mut q = QNet::new(d, 250, 2, actions, 1.0, 0)?;
-        let mut rprop = Rprop::new(&q.net, 0.01, 1.0);
+        let mut rprop = Rprop::new(&q.net, 0.01, STEP_MIN, 1.0);
         let t = Instant::now();
         loss = fit(&mut q, &batch, &targets, epochs, &mut rprop)?;
         if r > 0 {

@@ -1,7 +1,7 @@
 //! NFQ learns on problems whose answer is known; its targets are what the docs say.
 
 use pve::data::task::Task;
-use pve::model::rprop::Rprop;
+use pve::model::rprop::{Rprop, STEP_MIN};
 use pve::stages::nfq::algorithm::{self, Env, NfqConfig, Outcome, QNet, Transition};
 
 /// A chain of `n` cells; actions left / stay / right; reward pos / (n - 1) per decision (1 in
@@ -143,7 +143,7 @@ fn fit_reduces_the_error_on_the_taken_actions_only() {
             .sum::<f64>()
     };
     let before = err(&q);
-    let mut rprop = Rprop::new(&q.net, 0.01, 1.0);
+    let mut rprop = Rprop::new(&q.net, 0.01, STEP_MIN, 1.0);
     algorithm::fit(&mut q, &batch, &targets, 200, &mut rprop).unwrap();
     let after = err(&q);
     assert!(after < 0.05 * before && after < 0.01, "squared error {before} -> {after}");
@@ -157,7 +157,7 @@ fn fit_reduces_the_error_on_the_taken_actions_only() {
     };
     let hidden = |q: &QNet| q.net.weights[0].clone();
     let (w0, b0, h0) = (out(&q).0, out(&q).1, hidden(&q));
-    let mut rprop = Rprop::new(&q.net, 0.01, 1.0);
+    let mut rprop = Rprop::new(&q.net, 0.01, STEP_MIN, 1.0);
     algorithm::fit(&mut q, &on0, &targets, 20, &mut rprop).unwrap();
     let (w1, b1) = out(&q);
     for r in 0..16 {
@@ -187,7 +187,7 @@ fn a_warm_started_rprop_keeps_a_fitted_network_fitted() {
         .collect();
     let targets: Vec<f64> = batch.iter().map(|t| -0.5 - 0.4 * t.state[1] as f64 * t.state[0] as f64).collect();
     let mut fitted = QNet::new(2, 32, 2, 3, 1.0, 4).unwrap();
-    let mut rprop = Rprop::new(&fitted.net, 0.01, 1.0);
+    let mut rprop = Rprop::new(&fitted.net, 0.01, STEP_MIN, 1.0);
     let first = algorithm::fit(&mut fitted, &batch, &targets, 300, &mut rprop).unwrap();
     assert!(first < 2e-3, "the first fit reaches a loss of {first}");
     // One more Rprop epoch each way: the loss reported is the one before that epoch's step,
@@ -195,7 +195,7 @@ fn a_warm_started_rprop_keeps_a_fitted_network_fitted() {
     let (mut warm, mut cold) = (QNet::new(2, 32, 2, 3, 1.0, 0).unwrap(), QNet::new(2, 32, 2, 3, 1.0, 0).unwrap());
     (warm.net, cold.net) = (fitted.net.clone(), fitted.net.clone());
     let after_warm = algorithm::fit(&mut warm, &batch, &targets, 2, &mut rprop).unwrap();
-    let mut restarted = Rprop::new(&cold.net, 0.01, 1.0);
+    let mut restarted = Rprop::new(&cold.net, 0.01, STEP_MIN, 1.0);
     let after_cold = algorithm::fit(&mut cold, &batch, &targets, 2, &mut restarted).unwrap();
     assert!(after_warm <= 1.05 * first, "warm: {first} -> {after_warm}");
     assert!(after_cold > 100.0 * first, "restarted: {first} -> {after_cold}");
@@ -236,6 +236,10 @@ fn bad_nfq_settings_are_named() {
     assert!(bad.validate().unwrap_err().to_string().contains("nfq.trials"));
     let bad = NfqConfig { rprop_step0: 2.0, rprop_step_max: 1.0, ..Default::default() };
     assert!(bad.validate().unwrap_err().to_string().contains("nfq.rprop_step0"));
+    let bad = NfqConfig { rprop_step_min: 0.0, ..Default::default() };
+    assert!(bad.validate().unwrap_err().to_string().contains("nfq.rprop_step_min"));
+    let bad = NfqConfig { rprop_step_min: 0.1, ..Default::default() };
+    assert!(bad.validate().unwrap_err().to_string().contains("step_min <= step0"));
     let bad = NfqConfig { preset: "literal".into(), ..Default::default() };
     let e = bad.validate().unwrap_err().to_string();
     assert!(e.contains("nfq.preset") && e.contains("literal") && e.contains("paper"), "{e}");

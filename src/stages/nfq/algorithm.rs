@@ -32,7 +32,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::model::full_batch::FullBatch;
 use crate::model::mlp::{Activation, Mlp};
-use crate::model::rprop::Rprop;
+use crate::model::rprop::{Rprop, STEP_MIN};
 
 /// A control problem with discrete actions, seen through some state representation.
 pub trait Env {
@@ -142,6 +142,12 @@ pub struct NfqConfig {
     /// Rprop's initial and largest step size (Riedmiller's usual: 0.1 and 50).
     pub rprop_step0: f64,
     pub rprop_step_max: f64,
+    /// Rprop's smallest step size (the usual 1e-6). Rprop moves every weight by its step size
+    /// whatever its gradient's magnitude, and the 250 weights into a sigmoid unit move
+    /// together, so on this network most step sizes shrink to this bound within the first
+    /// fit and stay there: with `rprop_warm_start` it is the fit's learning rate.
+    #[serde(skip_serializing_if = "is_usual_step_min")]
+    pub rprop_step_min: f64,
     /// Whether each fit goes on from the previous fit's Rprop state (every weight's step size
     /// and last gradient sign) instead of starting every step size at `rprop_step0`. A
     /// restarted Rprop's first step moves every weight by `rprop_step0` at once, which can
@@ -174,6 +180,10 @@ fn is_false(b: &bool) -> bool {
     !b
 }
 
+fn is_usual_step_min(m: &f64) -> bool {
+    *m == STEP_MIN as f64
+}
+
 impl Default for NfqConfig {
     fn default() -> Self {
         NfqConfig {
@@ -203,6 +213,7 @@ impl Default for NfqConfig {
             rprop_warm_start: None,
             rprop_step0: 0.01,
             rprop_step_max: 1.0,
+            rprop_step_min: STEP_MIN as f64,
             input_scaling: "per_dimension".into(),
             previous_action: false,
             cross_products: false,
@@ -363,8 +374,11 @@ impl NfqConfig {
         );
         ensure!(self.goal_cost > 0.0 && self.goal_cost <= 1.0, "nfq.goal_cost = {}: expected (0, 1]", self.goal_cost);
         ensure!(
-            self.rprop_step0 > 0.0 && self.rprop_step_max >= self.rprop_step0,
-            "nfq.rprop_step0 = {} and nfq.rprop_step_max = {}: expected 0 < step0 <= step_max",
+            self.rprop_step_min > 0.0
+                && self.rprop_step0 >= self.rprop_step_min
+                && self.rprop_step_max >= self.rprop_step0,
+            "nfq.rprop_step_min = {}, nfq.rprop_step0 = {} and nfq.rprop_step_max = {}: expected 0 < step_min <= step0 <= step_max",
+            self.rprop_step_min,
             self.rprop_step0,
             self.rprop_step_max
         );
@@ -527,7 +541,8 @@ pub fn run_trial(
     let mut results = Vec::with_capacity(cfg.epochs);
     let start = std::time::Instant::now();
     let mut fit_seconds = 0.0;
-    let new_rprop = |q: &QNet| Rprop::new(&q.net, cfg.rprop_step0 as f32, cfg.rprop_step_max as f32);
+    let new_rprop =
+        |q: &QNet| Rprop::new(&q.net, cfg.rprop_step0 as f32, cfg.rprop_step_min as f32, cfg.rprop_step_max as f32);
     let mut rprop = new_rprop(&q);
     for epoch in 0..cfg.epochs {
         let fraction = cfg.random_starts();
