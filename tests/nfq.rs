@@ -113,13 +113,39 @@ fn targets_are_reward_plus_best_next_q_clamped() {
         Transition { state: vec![0.0, 0.0], action: 2, rescaled: -20.0, next: next.clone(), terminal: false },
         Transition { state: vec![0.0, 0.0], action: 2, rescaled: 0.5, next: next.clone(), terminal: true },
     ];
-    let t = algorithm::targets(&q, &batch, 1.0, 10.0).unwrap();
+    let t = algorithm::targets(&q, &batch, 1.0, 0.0, 10.0).unwrap();
     assert!((t[0] - (-0.5 + best).clamp(-10.0, 0.0)).abs() < 1e-6, "{t:?} vs best next {best}");
     assert_eq!(t[1], -0.5, "terminal: no future");
     assert_eq!(t[2], -10.0, "clamped to -max_cost");
     assert_eq!(t[3], 0.0, "clamped to 0: no return is positive");
-    let t_disc = algorithm::targets(&q, &batch[..1], 0.5, 10.0).unwrap();
+    let t_disc = algorithm::targets(&q, &batch[..1], 0.5, 0.0, 10.0).unwrap();
     assert!((t_disc[0] - (-0.5 + 0.5 * best).clamp(-10.0, 0.0)).abs() < 1e-6);
+}
+
+/// Advantage learning takes alpha times the taken action's gap to its state's best action off
+/// the target: nothing for the best action, alpha times the gap for the others.
+#[test]
+fn advantage_learning_widens_the_gap_to_the_best_action() {
+    let q = QNet::new(2, 8, 2, 3, 10.0, 1).unwrap();
+    let (state, next) = (vec![0.3f32, 0.9], vec![0.5f32, -0.25]);
+    let here = q.q_values(&state, 2).unwrap();
+    let best_here = algorithm::argmax(&here);
+    let gaps: Vec<f64> = here.iter().map(|&v| (here[best_here] - v) as f64).collect();
+    assert!(gaps.iter().any(|&g| g > 1e-4), "an untrained network with equal Q-values: {here:?}");
+    let batch: Vec<Transition> = (0..3)
+        .map(|action| Transition { state: state.clone(), action, rescaled: -30.0, next: next.clone(), terminal: false })
+        .collect();
+    // A cost far from both clamps, so the targets show the gap whole.
+    let plain = algorithm::targets(&q, &batch, 0.9, 0.0, 100.0).unwrap();
+    let widened = algorithm::targets(&q, &batch, 0.9, 0.5, 100.0).unwrap();
+    assert!(widened.iter().all(|&t| t > -100.0 && t < 0.0), "clamped: {widened:?}");
+    for a in 0..3 {
+        assert!(
+            (plain[a] - widened[a] - 0.5 * gaps[a]).abs() < 1e-6,
+            "action {a}: {plain:?} vs {widened:?}, gaps {gaps:?}"
+        );
+    }
+    assert_eq!(plain[best_here], widened[best_here], "the best action's target moved");
 }
 
 #[test]
@@ -245,6 +271,8 @@ fn bad_nfq_settings_are_named() {
     assert!(e.contains("nfq.preset") && e.contains("literal") && e.contains("paper"), "{e}");
     let bad = NfqConfig { random_starts: Some(1.5), ..Default::default() };
     assert!(bad.validate().unwrap_err().to_string().contains("nfq.random_starts"));
+    let bad = NfqConfig { advantage_learning: 1.0, ..Default::default() };
+    assert!(bad.validate().unwrap_err().to_string().contains("nfq.advantage_learning"));
     let bad = NfqConfig { episodes_per_epoch: Some(0), ..Default::default() };
     assert!(bad.validate().unwrap_err().to_string().contains("nfq.episodes_per_epoch"));
     // A repeat alone is fine: the horizon comes from the task.

@@ -114,6 +114,13 @@ pub struct NfqConfig {
     pub random_starts: Option<f64>,
     /// Per decision; 1 = no discounting (the paper). Default: the preset's.
     pub discount: Option<f64>,
+    /// Advantage learning's alpha (Baird 1999; Bellemare et al. 2016, "Increasing the Action
+    /// Gap"): each target also loses alpha (max_b Q(s, b) - Q(s, a)), which leaves the greedy
+    /// action's value where it is and widens the gap to the others by about 1 / (1 - alpha).
+    /// Where the gap between two actions is smaller than the fit's error, the error picks the
+    /// greedy action; this widens the gap instead. 0 = NFQ's own targets.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub advantage_learning: f64,
     /// What the Q-function learns to minimise: "reward" (the paper's reading: `1 - reward` per
     /// control step) or "goal" (Riedmiller's NFQ: `goal_cost` per control step outside the
     /// task's goal region, 0 inside).
@@ -180,6 +187,10 @@ fn is_false(b: &bool) -> bool {
     !b
 }
 
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
+}
+
 fn is_usual_step_min(m: &f64) -> bool {
     *m == STEP_MIN as f64
 }
@@ -202,6 +213,7 @@ impl Default for NfqConfig {
             epsilon: 0.1,
             random_starts: None,
             discount: None,
+            advantage_learning: 0.0,
             optimal_width: None,
             optimal_cell: 0.05,
             cost: "reward".into(),
@@ -354,6 +366,11 @@ impl NfqConfig {
         );
         let discount = self.discount();
         ensure!(discount > 0.0 && discount <= 1.0, "nfq.discount = {discount}: expected (0, 1]");
+        ensure!(
+            (0.0..1.0).contains(&self.advantage_learning),
+            "nfq.advantage_learning = {}: expected 0 <= alpha < 1",
+            self.advantage_learning
+        );
         ensure!(self.optimal_cell > 0.0, "nfq.optimal_cell = {}: expected > 0", self.optimal_cell);
         ensure!(
             COSTS.contains(&self.cost.as_str()),
@@ -434,21 +451,32 @@ pub fn argmax(q: &[f32]) -> usize {
 }
 
 /// NFQ's targets: rescaled reward plus the discounted best next Q-value (none after a terminal
-/// transition), clamped to [-max_cost, 0], where every return lies.
-pub fn targets(q: &QNet, batch: &[Transition], discount: f64, max_cost: f64) -> Result<Vec<f64>> {
+/// transition), less `advantage` times the taken action's gap to the best action in its own
+/// state (advantage learning; 0 = none), clamped to [-max_cost, 0], where every return lies.
+pub fn targets(q: &QNet, batch: &[Transition], discount: f64, advantage: f64, max_cost: f64) -> Result<Vec<f64>> {
     if batch.is_empty() {
         return Ok(Vec::new());
     }
     let d = batch[0].next.len();
-    let next: Vec<f32> = batch.iter().flat_map(|t| t.next.iter().copied()).collect();
-    let qn = q.q_values(&next, d)?;
+    let values = |states: Vec<f32>| q.q_values(&states, d);
+    let qn = values(batch.iter().flat_map(|t| t.next.iter().copied()).collect())?;
     let a = qn.len() / batch.len();
+    let best = |q: &[f32]| q.iter().copied().fold(f32::MIN, f32::max) as f64;
+    // The gap is only needed, and only computed, with advantage learning.
+    let qs =
+        if advantage > 0.0 { values(batch.iter().flat_map(|t| t.state.iter().copied()).collect())? } else { vec![] };
     Ok(batch
         .iter()
         .enumerate()
         .map(|(i, t)| {
-            let future = if t.terminal { 0.0 } else { qn[i * a..(i + 1) * a].iter().copied().fold(f32::MIN, f32::max) };
-            (t.rescaled + discount * future as f64).clamp(-max_cost, 0.0)
+            let future = if t.terminal { 0.0 } else { best(&qn[i * a..(i + 1) * a]) };
+            let gap = if advantage > 0.0 {
+                let here = &qs[i * a..(i + 1) * a];
+                best(here) - here[t.action] as f64
+            } else {
+                0.0
+            };
+            (t.rescaled + discount * future - advantage * gap).clamp(-max_cost, 0.0)
         })
         .collect())
 }
@@ -563,7 +591,7 @@ pub fn run_trial(
         let mut loss = 0.0;
         let fit_start = std::time::Instant::now();
         for _ in 0..cfg.iterations {
-            let t = targets(&q, &batch, cfg.discount(), env.max_cost())?;
+            let t = targets(&q, &batch, cfg.discount(), cfg.advantage_learning, env.max_cost())?;
             if !cfg.rprop_warm_start() {
                 rprop = new_rprop(&q);
             }
