@@ -461,7 +461,7 @@ pub fn targets(q: &QNet, batch: &[Transition], discount: f64, advantage: f64, ma
     let values = |states: Vec<f32>| q.q_values(&states, d);
     let qn = values(batch.iter().flat_map(|t| t.next.iter().copied()).collect())?;
     let a = qn.len() / batch.len();
-    let best = |q: &[f32]| q.iter().copied().fold(f32::MIN, f32::max) as f64;
+    let best = |row: &[f32]| row.iter().copied().fold(f32::MIN, f32::max) as f64;
     // The gap is only needed, and only computed, with advantage learning.
     let qs =
         if advantage > 0.0 { values(batch.iter().flat_map(|t| t.state.iter().copied()).collect())? } else { vec![] };
